@@ -1,0 +1,1 @@
+"""inverse: fit wave inputs (droplets, heightfields) to caustic images with optimistix."""

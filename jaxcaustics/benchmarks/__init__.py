@@ -1,0 +1,1 @@
+"""Benchmarks behind `jaxcaustics bench` (timed against baselines in the same process)."""

@@ -1,0 +1,27 @@
+"""Built-in default scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .water import Drops
+
+
+def default_drops(count: int = 3, seed: int | None = None, steps: int = 200) -> Drops:
+    """The default pool's droplets: `count` drops of radius 0.08 and strength 0.04.
+
+    With `seed=None` the first three sit at fixed, asymmetric places and fall at steps 0, 20
+    and 45 (more drops cycle through random places); with a seed they are placed at random
+    inside the pool and fall during the first quarter of the run.
+    """
+    if count < 0:
+        raise ValueError(f"count must be >= 0, got {count}")
+    fixed = np.array([[-0.35, -0.2], [0.3, 0.25], [0.05, -0.45]])
+    rng = np.random.default_rng(seed if seed is not None else 12345)
+    centers = rng.uniform(-0.7, 0.7, size=(count, 2))
+    when = rng.integers(0, max(1, steps // 4), size=count)
+    if seed is None:
+        k = min(count, 3)
+        centers[:k] = fixed[:k]
+        when[:k] = np.array([0, 20, 45])[:k]
+    return Drops(centers, np.full(count, 0.08), np.full(count, 0.04), when.astype(np.int32))
