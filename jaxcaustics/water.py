@@ -223,11 +223,14 @@ def drop_profile(n: int, center, radius, strength, dtype=jnp.float32) -> jnp.nda
     x, z = grid.mesh(n, dtype)
     center = jnp.asarray(center, dtype)
     d2 = (x - center[0]) ** 2 + (z - center[1]) ** 2
-    # Double `where` keeps d(sqrt)/d(d2) finite at d2 = 0, where the profile is flat anyway.
-    positive = d2 > 0
-    dist = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
-    u = jnp.maximum(0.0, 1.0 - dist / radius)
-    return 0.5 * strength * (1.0 - jnp.cos(jnp.pi * u))
+    # s/2·(1 − cos(π(1 − d/r))) = s/2·(1 + cos(π d/r)) for d < r. `cos(√y)`, y = (π d/r)², is
+    # smooth in d²: near y = 0 use its Taylor series (double `where`), so first *and* second
+    # derivatives are right when the centre sits on a sample (a plain sqrt gives a wrong Hessian).
+    y = (jnp.pi**2) * d2 / (radius * radius)
+    small = y < 1e-4
+    ys = jnp.where(small, 1.0, y)
+    c = jnp.where(small, 1.0 - y / 2 + y * y / 24 - y**3 / 720, jnp.cos(jnp.sqrt(ys)))
+    return jnp.where(y < jnp.pi**2, 0.5 * strength * (1.0 + c), 0.0)
 
 
 def add_drop(state: WaterState, center, radius, strength) -> WaterState:
