@@ -369,6 +369,14 @@ def _simulate(state, params, drops, start, steps: int, save_every: int | None):
 _simulate_jit = jax.jit(_simulate, static_argnames=("steps", "save_every"))
 
 
+def _is_count(x, minimum: int) -> bool:
+    """`x` is an integer (or integral number) `>= minimum`; `False` for anything else (None, str)."""
+    try:
+        return not isinstance(x, bool) and int(x) == x and x >= minimum
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
 def simulate(
     state: WaterState,
     params: WaterParams = WaterParams(),
@@ -398,9 +406,9 @@ def simulate(
     """
     check_state(state)
     _check_params(params)
-    if isinstance(steps, bool) or int(steps) != steps or steps < 0:
+    if not _is_count(steps, 0):
         raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
-    if save_every is not None and (int(save_every) != save_every or save_every < 1):
+    if save_every is not None and not _is_count(save_every, 1):
         raise ValueError(f"save_every must be an integer >= 1, got {save_every!r}")
     if drops is not None and not isinstance(drops, Drops):
         raise TypeError(f"drops must be a Drops schedule, got {type(drops).__name__}")
