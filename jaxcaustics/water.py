@@ -90,7 +90,9 @@ class WaterParams(eqx.Module):
         - `time_step`: `dt`, seconds; default the paper's Courant number, `c·dt/dx = 1/√2`.
         - `damping_rate`: `γ`, 1/s; the velocity decays as `exp(−γ t)`.
 
-        **Returns:** `WaterParams(k = (c·dt/dx)², λ = exp(−γ·dt))`. The same physical
+        **Returns:** `WaterParams(k = (c·dt/dx)²/√λ, λ = exp(−γ·dt))` (`k = (c·dt/dx)²` without
+        damping; the `1/√λ` splits the damping symmetrically about the force, which keeps the
+        scheme second order in `dt`, measured in the tests). The same physical
         simulation then runs at any resolution (with `n`-times more steps per unit time).
         """
         if int(n) < 2:
@@ -102,8 +104,11 @@ class WaterParams(eqx.Module):
         check_positive("time_step", time_step)
         if damping_rate < 0 or not math.isfinite(damping_rate):
             raise ValueError(f"damping_rate must be finite and >= 0, got {damping_rate}")
-        coupling = (wave_speed * time_step / dx) ** 2
         attenuation = math.exp(-damping_rate * time_step)
+        # v ← λ(v + k'·L h) with k' = k/√λ is v ← √λ(√λ·v + k·L h): half the damping on each
+        # side of the force (Strang splitting), second order in dt also when γ > 0 (with k' = k
+        # it is first order). Stable whenever k ≤ 1/2, since (1 + λ)/(4λ) ≥ 1/(2√λ).
+        coupling = (wave_speed * time_step / dx) ** 2 / math.sqrt(attenuation)
         return cls(coupling, attenuation, boundary)
 
 
