@@ -318,37 +318,104 @@ def _drops_at(n, drops: Drops, t, dtype):
 # Time loop
 
 
+# Steps per fused block. Measured on 2-core CPU (jaxcaustics bench water, float32): K = 3 is the
+# best at 256² and 1024²; K ≥ 6 is slower (XLA fuses the block into one loop that recomputes
+# the stencil cone) and, in float32, drifts from the single-step path by more than rounding.
+_FUSE = 3
+
+
+def _ghost_pad(x, width: int, boundary):
+    """Extend `x` by `width` ghost cells per side that evolve consistently under the stencil.
+
+    Reflecting (clamped) edges are a half-sample mirror (`mode="symmetric"`), periodic a wrap.
+    """
+    return jnp.pad(x, width, mode="wrap" if boundary == "periodic" else "symmetric")
+
+
+def _valid_step(h, v, k, lam):
+    """One update on the interior only: `(M, M)` fields give `(M − 2, M − 2)` (no padding).
+
+    Same operation order as `laplacian`, so it agrees with `_step` to rounding.
+    """
+    c = h[1:-1, 1:-1]
+    v = lam * (v[1:-1, 1:-1] + k * (h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * c))
+    return c + v, v
+
+
+def _fused_steps(h, v, k, lam, boundary, count: int):
+    """`count` updates with one ghost padding (temporal blocking): no per-step pad or copy."""
+    h, v = _ghost_pad(h, count, boundary), _ghost_pad(v, count, boundary)
+    for _ in range(count):
+        h, v = _valid_step(h, v, k, lam)
+    return h, v
+
+
 def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     """`steps` updates from step index `t0`, adding scheduled drops; checkpointed in blocks.
 
-    Reverse-mode memory is `O(sqrt(steps))` states: the outer scan stores one state per block
-    and each block's `steps/block` inner states are recomputed on the way back.
+    Updates run in fused chunks of `_FUSE` steps (`_fused_steps`); a chunk with a drop falling
+    strictly inside it takes `_FUSE` single steps instead (`lax.cond`), a drop at its first step
+    is added before it. Reverse-mode memory is `O(sqrt(steps))` states: the outer scan stores one
+    state per block and each block's inner chunks are recomputed on the way back.
     """
     n = h.shape[0]
+    fuse = _FUSE if n >= _FUSE else 1
 
-    def body(carry, t):
+    def drop_in(h, t):
+        if drops is None:
+            return h
+        return jax.lax.cond(
+            jnp.any(drops.step == t),
+            lambda h: h + _drops_at(n, drops, t, h.dtype).astype(h.dtype),
+            lambda h: h,
+            h,
+        )
+
+    def single(carry, t):
         h, v = carry
-        if drops is not None:
-            h = jax.lax.cond(
-                jnp.any(drops.step == t),
-                lambda h: h + _drops_at(n, drops, t, h.dtype),
-                lambda h: h,
-                h,
-            )
-        return _step(h, v, k, lam, boundary), None
+        return _step(drop_in(h, t), v, k, lam, boundary)
+
+    def chunk(carry, t):
+        if fuse == 1:
+            return single(carry, t)
+        h, v = carry
+        carry = (drop_in(h, t), v)
+
+        def fast(c):
+            return _fused_steps(*c, k, lam, boundary, fuse)
+
+        if drops is None:
+            return fast(carry)
+
+        def slow(c):
+            c = _step(*c, k, lam, boundary)
+            for j in range(1, fuse):
+                c = single(c, t + j)
+            return c
+
+        inside = jnp.any((drops.step > t) & (drops.step < t + fuse))
+        return jax.lax.cond(inside, slow, fast, carry)
 
     def run(carry, ts):
-        return jax.lax.scan(body, carry, ts)[0]
+        return jax.lax.scan(lambda c, t: (chunk(c, t), None), carry, ts)[0]
 
-    if steps == 0:
-        return h, v
-    block = max(1, int(math.isqrt(steps)))
-    n_blocks, tail = divmod(steps, block)
-    ts = t0 + jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
-    block_fn = jax.checkpoint(run)
-    carry = jax.lax.scan(lambda c, t: (block_fn(c, t), None), (h, v), ts)[0]
-    if tail:
-        carry = run(carry, t0 + n_blocks * block + jnp.arange(tail, dtype=jnp.int32))
+    carry = (h, v)
+    chunks, rest = divmod(steps, fuse)
+    if chunks:
+        block = max(1, int(math.isqrt(chunks)))
+        n_blocks, tail = divmod(chunks, block)
+        starts = t0 + fuse * jnp.arange(chunks, dtype=jnp.int32)
+        block_fn = jax.checkpoint(run)
+        carry = jax.lax.scan(
+            lambda c, ts: (block_fn(c, ts), None),
+            carry,
+            starts[: n_blocks * block].reshape(n_blocks, block),
+        )[0]
+        if tail:
+            carry = run(carry, starts[n_blocks * block :])
+    if rest:
+        ts = t0 + chunks * fuse + jnp.arange(rest, dtype=jnp.int32)
+        carry = jax.lax.scan(lambda c, t: (single(c, t), None), carry, ts)[0]
     return carry
 
 

@@ -1,0 +1,91 @@
+"""The fused (temporally blocked) water kernel agrees with single `step`s, and differentiates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import jaxcaustics as jc
+from jaxcaustics import water
+from jaxcaustics.water import Drops
+
+# Chunks start at multiples of water._FUSE (3): drops at a chunk start (0, 3, 6), strictly
+# inside a chunk (4, 11), on the last update (19) and never (40).
+STEPS = (0, 1, 2, 7, 12, 20)
+DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
+
+
+def _state(n, dtype, seed=0):
+    rng = np.random.default_rng(seed)
+    h = jnp.asarray(rng.standard_normal((n, n)), dtype)
+    v = jnp.asarray(0.1 * rng.standard_normal((n, n)), dtype)
+    return jc.WaterState(h, v)
+
+
+def _drops(dtype):
+    m = len(DROP_STEPS)
+    rng = np.random.default_rng(1)
+    return Drops(
+        jnp.asarray(rng.uniform(-0.8, 0.8, (m, 2)), dtype),
+        jnp.full((m,), 0.3, dtype),
+        jnp.asarray(rng.uniform(-0.5, 0.5, m), dtype),
+        jnp.asarray(DROP_STEPS, jnp.int32),
+    )
+
+
+def _stepwise(state, params, steps, drops):
+    dtype = state.height.dtype
+    for t in range(steps):
+        falling = [] if drops is None else np.flatnonzero(np.asarray(drops.step) == t)
+        for m in falling:
+            s = jc.add_drop(state, drops.center[m], drops.radius[m], drops.strength[m])
+            state = jc.WaterState(s.height.astype(dtype), s.velocity)
+        state = jc.step(state, params)
+    return state
+
+
+@pytest.mark.parametrize("boundary", ["reflect", "periodic"])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("n", [16, 23])
+def test_fused_equals_single_steps(boundary, dtype, n):
+    assert water._FUSE > 1  # the fused path is the one under test
+    params = jc.WaterParams(0.5, 0.995, boundary)
+    state, drops = _state(n, dtype), _drops(dtype)
+    tol = dict(rtol=1e-5, atol=2e-5) if dtype == jnp.float32 else dict(rtol=1e-12, atol=1e-12)
+    for steps in STEPS:
+        for d in (None, drops):
+            out = jc.simulate(state, params, steps, drops=d)
+            ref = _stepwise(state, params, steps, d)
+            assert out.height.dtype == dtype
+            np.testing.assert_allclose(out.height, ref.height, **tol)
+            np.testing.assert_allclose(out.velocity, ref.velocity, **tol)
+
+
+def test_chunks_and_frames_agree():
+    """`start` offsets and `save_every` (chunk edges not multiples of _FUSE) change nothing."""
+    params, state, drops = jc.WaterParams(), _state(16, jnp.float64), _drops(jnp.float64)
+    full = jc.simulate(state, params, 20, drops=drops)
+    a = jc.simulate(state, params, 5, drops=drops)
+    b = jc.simulate(a, params, 15, drops=drops, start=5)
+    np.testing.assert_allclose(b.height, full.height, rtol=1e-12, atol=1e-12)
+    end, frames = jc.simulate(state, params, 20, drops=drops, save_every=7)
+    np.testing.assert_allclose(end.height, full.height, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(frames[1], jc.simulate(state, params, 14, drops=drops).height,
+                               rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("boundary", ["reflect", "periodic"])
+def test_check_grads_through_fused_simulate(boundary):
+    """Forward and reverse mode through fused chunks, a drop inside a chunk, and the tail."""
+    state = _state(16, jnp.float64)
+    drops = Drops([[0.1, -0.2]], 0.5, 0.3, [4])
+
+    def f(h, k, lam, center, strength):
+        p = jc.WaterParams(k, lam, boundary)
+        d = Drops(center[None], drops.radius, strength[None], drops.step)
+        return jc.simulate(jc.WaterState(h, state.velocity), p, 11, drops=d).height
+
+    args = (state.height, jnp.asarray(0.45), jnp.asarray(0.99), drops.center[0],
+            drops.strength[0])
+    check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
