@@ -122,7 +122,7 @@ def _intersect(surface, x0, z0, l, march: int, newton: int):
             hi = jnp.where(fy > 0, y, hi)
             step = fy / jnp.where(dfy > 0, dfy, 1.0)
             yn = y - step
-            ok = (dfy > 0) & (yn > lo) & (yn < hi)
+            ok = (dfy > 0) & (yn >= lo) & (yn <= hi)
             return lo, hi, jnp.where(ok, yn, 0.5 * (lo + hi))
 
         lo, hi, y = jax.lax.fori_loop(0, newton, newton_body, (lo, hi, 0.5 * (lo + hi)))

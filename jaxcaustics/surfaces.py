@@ -349,18 +349,23 @@ def droplet_ring(
 # The exact refraction map's Jacobian
 
 
-def _map_jacobian(surface, x, z, depth, ior, light_dir):
+@jax.jit
+def _map_jacobian_jit(surface, x, z, depth, ior, light_dir):
     from .reference import floor_point
-
-    x, z = jnp.broadcast_arrays(jnp.asarray(x, surface.dtype), jnp.asarray(z, surface.dtype))
-    shape = x.shape
 
     def fp(p):
         xf, zf, _ = floor_point(surface, p[0], p[1], depth=depth, ior=ior, light_dir=light_dir)
         return jnp.stack([xf, zf])
 
-    jac = jax.vmap(jax.jacfwd(fp))(jnp.stack([x.ravel(), z.ravel()], -1))
-    return jac, shape
+    return jax.vmap(jax.jacfwd(fp))(jnp.stack([x.ravel(), z.ravel()], -1))
+
+
+def _map_jacobian(surface, x, z, depth, ior, light_dir):
+    dtype = surface.dtype
+    x, z = jnp.broadcast_arrays(jnp.asarray(x, dtype), jnp.asarray(z, dtype))
+    jac = _map_jacobian_jit(surface, x, z, jnp.asarray(depth, dtype), jnp.asarray(ior, dtype),
+                            jnp.asarray(light_dir, dtype))
+    return jac, x.shape
 
 
 def jacobian_det(surface, x, z, depth=1.0, ior=1.333, light_dir=(0.0, -1.0, 0.0)):
@@ -390,23 +395,43 @@ def paraxial_intensity(surface, x, z, depth=1.0, ior=1.333, light_dir=(0.0, -1.0
 # --------------------------------------------------------------------------------------------
 # The accuracy suite
 
-SUITE_NOTES = {}
-"""Per-suite-entry notes (max intensity at depth 1, ior 1.333, vertical light), filled below."""
+SUITE_CONTRASTS = {
+    # name: (max floor intensity, min det J of the refraction map, max slope); depth 1,
+    # ior 1.333, vertical sun, Fresnel on, 256² map at 64 photons/pixel (n = 256 samples for
+    # the droplets; at n = 128 the droplet maxima are 2.3 and 11.7).
+    "flat": (1.0, 1.0, 0.0),
+    "bump_weak": (1.41, 0.76, 0.06),
+    "bump": (2.27, 0.45, 0.15),
+    "bump_fold": (180.0, -0.07, 0.61),  # past the fold: a caustic ring and a focus at the centre
+    "sines": (1.44, 0.74, 0.10),
+    "sines_fold": (59.0, -0.08, 0.64),  # past the fold; some light leaves the square (flux 0.953)
+    "droplet": (1.75, 0.35, 0.08),
+    "droplet_fold": (11.0, -0.45, 0.20),  # past the fold
+}
+"""Contrast of each `default_suite` entry (measured with `reference.floor_caustics`)."""
+
+
+_SINE_K = [[9.0, 2.0], [-3.0, 8.0], [6.0, -7.0]]
+_SINE_PHASE = [0.3, 1.1, 2.0]
 
 
 def default_suite(n: int = 256, dtype=None) -> dict:
     """The accuracy suite, name → `Surface` (analytic) or `(n, n)` heights (sampled only).
 
-    Contrasts (maximum floor intensity relative to flat water, depth 1, ior 1.333, vertical
-    sun, from `reference.floor_caustics` at a 256² map) are in `SUITE_CONTRASTS`.
+    Contrasts run from 1.4× (`bump_weak`) to well past the first caustic fold (`*_fold`: the
+    refraction map's Jacobian determinant changes sign), at depth 1, ior 1.333, vertical sun;
+    the measured maximum intensities and minimum Jacobians are in `SUITE_CONTRASTS`. The
+    analytic entries do not depend on `n`; the droplets are simulated at `n` (same physical
+    wavefront travel, 0.4 world units, at every `n`).
     """
     n = int(n)
     return {
         "flat": Flat(),
-        "bump_weak": GaussianBump((0.1, -0.05), 0.012, 0.2),
-        "bump": GaussianBump((0.1, -0.05), 0.04, 0.2),
-        "bump_fold": GaussianBump((0.1, -0.05), 0.1, 0.2),
-        "sines": SumOfSines([0.004, 0.003, 0.002], [[9.0, 2.0], [-3.0, 8.0], [6.0, -7.0]], [0.3, 1.1, 2.0]),
-        "sines_fold": SumOfSines([0.012, 0.009, 0.006], [[9.0, 2.0], [-3.0, 8.0], [6.0, -7.0]], [0.3, 1.1, 2.0]),
-        "droplet": droplet_ring(n, strength=0.05, dtype=dtype),
+        "bump_weak": GaussianBump((0.1, -0.05), 0.02, 0.2),
+        "bump": GaussianBump((0.1, -0.05), 0.05, 0.2),
+        "bump_fold": GaussianBump((0.1, -0.05), 0.2, 0.2),
+        "sines": SumOfSines([0.006, 0.0045, 0.003], _SINE_K, _SINE_PHASE),
+        "sines_fold": SumOfSines([0.04, 0.03, 0.02], _SINE_K, _SINE_PHASE),
+        "droplet": droplet_ring(n, strength=0.03, dtype=dtype),
+        "droplet_fold": droplet_ring(n, strength=0.08, dtype=dtype),
     }
