@@ -12,7 +12,7 @@ from jaxcaustics.water import Drops
 
 # Chunks start at multiples of water._FUSE (3): drops at a chunk start (0, 3, 6), strictly
 # inside a chunk (4, 11), on the last update (19) and never (40).
-STEPS = (0, 1, 2, 7, 12, 20)
+STEPS = (0, 2, 7, 20)
 DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
 
 

@@ -1,0 +1,218 @@
+"""`jaxcaustics bench water`: throughput of `simulate` against in-place numpy, gradient cost, and
+reverse-mode memory.
+
+Units: throughput in cell-updates per second (one cell, one step of the `v, h` update); times
+in seconds; memory in bytes (MiB in the table). The numpy baseline runs the same float32 update
+with reflecting edges in the same process, timed interleaved with ours, so the ratio (ours /
+numpy, higher is faster) is robust to the machine's speed drifting; ratios are medians of the
+per-repeat ratios.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+SIZES, QUICK_SIZES = (128, 256, 512, 1024), (64, 128)
+CELL_UPDATES_PER_CALL = 10_000_000  # steps per call ≈ this / N², to amortise dispatch
+MEMORY_N, MEMORY_STEPS, MEMORY_TARGET = 256, 10_000, 2 * 1024**3
+BYTES_PER_CELL_UPDATE = 16  # float32: read h, v and write h, v once (the bandwidth floor)
+
+
+def numpy_simulate(h, v, k, lam, steps, lap=None):
+    """The update in place on float arrays `h`, `v` (reflecting edges), `steps` times.
+
+    Preallocated scratch, in-place ufuncs with `out=`: the fair plain-numpy baseline.
+    """
+    lap = np.empty_like(h) if lap is None else lap
+    for _ in range(steps):
+        np.multiply(h, -4, out=lap)
+        np.add(lap[1:], h[:-1], out=lap[1:])
+        np.add(lap[:-1], h[1:], out=lap[:-1])
+        np.add(lap[:, 1:], h[:, :-1], out=lap[:, 1:])
+        np.add(lap[:, :-1], h[:, 1:], out=lap[:, :-1])
+        lap[0] += h[0]  # clamped edges: the missing neighbour is the cell itself
+        lap[-1] += h[-1]
+        lap[:, 0] += h[:, 0]
+        lap[:, -1] += h[:, -1]
+        np.multiply(lap, k, out=lap)
+        np.add(v, lap, out=v)
+        np.multiply(v, lam, out=v)
+        np.add(h, v, out=h)
+    return h, v
+
+
+def _median_times(fns, repeats):
+    """Interleaved wall times: `{name: [seconds, ...]}`, each fn called once per repeat."""
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return times
+
+
+def bench_size(n, repeats):
+    """One row: throughput of ours and numpy at `n`², their ratio, compile time, grad multiple."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+
+    steps = max(8, CELL_UPDATES_PER_CALL // (n * n))
+    rng = np.random.default_rng(0)
+    h0 = (0.1 * rng.standard_normal((n, n))).astype(np.float32)
+    v0 = np.zeros_like(h0)
+    params = jc.WaterParams()
+    state = jc.WaterState(jnp.asarray(h0), jnp.asarray(v0))
+    k, lam = np.float32(params.coupling), np.float32(params.attenuation)
+
+    t = time.perf_counter()
+    out = jc.simulate(state, params, steps)
+    out.height.block_until_ready()
+    first = time.perf_counter() - t
+
+    # Sanity: the baseline computes the same thing.
+    hn, vn = numpy_simulate(h0.copy(), v0.copy(), k, lam, steps)
+    err = float(np.max(np.abs(np.asarray(out.height) - hn)))
+    assert err < 1e-4, f"numpy baseline disagrees with simulate at N={n}: {err}"
+
+    def loss(h):
+        return jnp.sum(jc.simulate(jc.WaterState(h, state.velocity), params, steps).height ** 2)
+
+    grad = jax.jit(jax.grad(loss))
+    t = time.perf_counter()
+    grad(state.height).block_until_ready()
+    grad_first = time.perf_counter() - t
+
+    hb, vb, lap = h0.copy(), v0.copy(), np.empty_like(h0)
+    fns = {
+        "ours": lambda: jc.simulate(state, params, steps).height.block_until_ready(),
+        "numpy": lambda: numpy_simulate(hb, vb, k, lam, steps, lap),
+        "grad": lambda: grad(state.height).block_until_ready(),
+    }
+    times = _median_times(fns, repeats)
+    med = {name: float(np.median(ts)) for name, ts in times.items()}
+    ratio = float(np.median(np.array(times["numpy"]) / np.array(times["ours"])))
+    grad_x = float(np.median(np.array(times["grad"]) / np.array(times["ours"])))
+    cells = n * n * steps
+    return {
+        "n": n,
+        "steps_per_call": steps,
+        "ours_cell_updates_per_s": cells / med["ours"],
+        "numpy_cell_updates_per_s": cells / med["numpy"],
+        "ratio_ours_over_numpy": ratio,
+        "ours_s_per_call": med["ours"],
+        "numpy_s_per_call": med["numpy"],
+        "compile_s": max(0.0, first - med["ours"]),
+        "grad_compile_s": max(0.0, grad_first - med["grad"]),
+        "grad_s_per_call": med["grad"],
+        "grad_over_forward": grad_x,
+        "effective_bandwidth_GBps": cells * BYTES_PER_CELL_UPDATE / med["ours"] / 1e9,
+        "max_abs_diff_vs_numpy": err,
+    }
+
+
+def _memory_probe() -> None:
+    """(Run in a fresh process.) Reverse mode through `MEMORY_STEPS` at `MEMORY_N`², float32:
+    prints JSON with the peak RSS (bytes), XLA's compiled temp size and the run time."""
+    import resource
+
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+
+    n, steps = MEMORY_N, MEMORY_STEPS
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    params = jc.WaterParams()
+    h = 0.1 * jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    v = jnp.zeros_like(h)
+
+    def loss(h):
+        return jnp.sum(jc.simulate(jc.WaterState(h, v), params, steps).height ** 2)
+
+    compiled = jax.jit(jax.grad(loss)).lower(h).compile()
+    mem = compiled.memory_analysis()
+    t = time.perf_counter()
+    g = compiled(h).block_until_ready()
+    elapsed = time.perf_counter() - t
+    print(json.dumps({
+        "n": n,
+        "steps": steps,
+        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "rss_before_jax_work_bytes": rss_before,
+        "xla_temp_bytes": getattr(mem, "temp_size_in_bytes", None),
+        "grad_s": elapsed,
+        "grad_finite": bool(jnp.all(jnp.isfinite(g))),
+    }))
+
+
+def bench_memory():
+    """Run `_memory_probe` in a subprocess (its own peak RSS); returns its JSON plus the target."""
+    code = "from jaxcaustics.benchmarks.water import _memory_probe; _memory_probe()"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=900)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result["target_bytes"] = MEMORY_TARGET
+    result["within_target"] = result["peak_rss_bytes"] <= MEMORY_TARGET
+    return result
+
+
+def _write_json(path, data):
+    folder = os.path.dirname(path) or "."
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".water.", suffix=".json.tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def main(args) -> int:
+    """Run the benchmark, print a table, write `<args.out>/water.json`."""
+    import jax
+
+    quick = bool(args.quick)
+    sizes, repeats = (QUICK_SIZES, 3) if quick else (SIZES, 7)
+    print(f"water bench ({'quick' if quick else 'full'}): float32, reflecting edges, "
+          f"{jax.devices()[0].device_kind} ({os.cpu_count()} cores)")
+    header = (f"{'N':>5} {'steps':>6} {'ours Mcell/s':>13} {'numpy Mcell/s':>14} {'ratio':>6} "
+              f"{'compile s':>9} {'grad ×fwd':>9} {'GB/s eff':>8}")
+    print(header)
+    rows = []
+    for n in sizes:
+        r = bench_size(n, repeats)
+        rows.append(r)
+        print(f"{n:>5} {r['steps_per_call']:>6} {r['ours_cell_updates_per_s'] / 1e6:>13.0f} "
+              f"{r['numpy_cell_updates_per_s'] / 1e6:>14.0f} {r['ratio_ours_over_numpy']:>6.2f} "
+              f"{r['compile_s']:>9.2f} {r['grad_over_forward']:>9.2f} "
+              f"{r['effective_bandwidth_GBps']:>8.1f}", flush=True)
+    result = {"quick": quick, "dtype": "float32", "boundary": "reflect", "repeats": repeats,
+              "rows": rows, "target_ratio": 2.0}
+    if not quick:
+        m = bench_memory()
+        result["memory"] = m
+        if "error" in m:
+            print(f"reverse-mode memory probe failed: {m['error']}")
+        else:
+            print(f"reverse mode, {m['steps']} steps at {m['n']}²: peak RSS "
+                  f"{m['peak_rss_bytes'] / 2**20:.0f} MiB (XLA temp "
+                  f"{(m['xla_temp_bytes'] or 0) / 2**20:.0f} MiB), target 2048 MiB: "
+                  f"{'ok' if m['within_target'] else 'OVER'}; {m['grad_s']:.1f} s")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "water.json")
+    _write_json(path, result)
+    print(f"wrote {path}")
+    return 0
