@@ -2,6 +2,7 @@
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
+from .caustics import floor_caustics as floor_caustics, floor_flux as floor_flux
 from .grid import cell_centers as cell_centers, mesh as mesh, spacing as spacing
 from .image import read_image as read_image, write_image as write_image
 from .surface import height_gradient as height_gradient, normals as normals
