@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 SIZES, QUICK_SIZES = (128, 256, 512, 1024), (64, 128)
-CELL_UPDATES_PER_CALL = 10_000_000  # steps per call ≈ this / N², to amortise dispatch
+CELL_UPDATES_PER_CALL = 20_000_000  # steps per call ≈ this / N² (at least MIN_STEPS)
+MIN_STEPS = 48  # amortises dispatch and the scan set-up at large N
 MEMORY_N, MEMORY_STEPS, MEMORY_TARGET = 256, 10_000, 2 * 1024**3
 BYTES_PER_CELL_UPDATE = 16  # float32: read h, v and write h, v once (the bandwidth floor)
 
@@ -66,7 +67,7 @@ def bench_size(n, repeats):
 
     import jaxcaustics as jc
 
-    steps = max(8, CELL_UPDATES_PER_CALL // (n * n))
+    steps = max(MIN_STEPS, CELL_UPDATES_PER_CALL // (n * n))
     rng = np.random.default_rng(0)
     h0 = (0.1 * rng.standard_normal((n, n))).astype(np.float32)
     v0 = np.zeros_like(h0)
