@@ -33,8 +33,10 @@ so memory is bounded whatever `R` and `s`.
 
 **Convergence.** The pixel value is a stratified estimate of the area fraction of the pixel's
 preimage: only the `O(s)` strata cut by the preimage's boundary contribute variance, so the
-RMS error falls as `P^(−3/4)` in the photons per pixel `P` (measured slope −0.74 to −0.77 on
-the suite's bumps; tests assert ≤ −0.6), against `P^(−1/2)` for independent photons.
+RMS error falls as `P^(−3/4)` in the photons per pixel `P`, against `P^(−1/2)` for independent
+photons. Measured (32² map, RMS vs a 16384-photons/pixel run, P = 4 … 1024): slope −0.69 on a
+fold-free bump and −0.70 on a bump past the fold; RMS 0.14, 0.052, 0.021, 0.0082, 0.0029 at
+P = 4, 16, 64, 256, 1024 (intensities up to ~2). The test asserts a slope ≤ −0.6.
 
 **Sampled heights** go through `surfaces.Interpolated`: by default (`interpolant="bicubic"`) the
 C² cubic B-spline *interpolant* of the samples with mirrored (half-sample symmetric) extension
@@ -308,9 +310,10 @@ def floor_caustics(
     water: exactly 1 for flat water under vertical light, 0 where no light arrives. float64 when
     x64 is enabled and the heights (or the surface's parameters) are float64, else float32.
 
-    Run time (2 CPU cores, float64): about 1.2 s for a 256² map at 64 photons/pixel under
-    vertical light through the bicubic interpolant; tilted light costs ~30 surface evaluations
-    per photon instead of one.
+    Run time (2 CPU cores, after jit; this machine's speed varies ~2×): a 256² map at 64
+    photons/pixel (4.2 M photons), vertical sun, takes 1.0–2.0 s through the bicubic
+    interpolant in float64 (1.35 s float32), 0.5 s for an analytic `GaussianBump`; compile
+    2–5 s. A tilted sun costs ~35 surface evaluations per photon instead of one: ~9–11 s.
     """
     check_light_dir(light_dir)
     check_ior(ior)
