@@ -206,14 +206,14 @@ def test_convergence_rate_in_photons():
 )
 def test_bicubic_interpolant_reproduces_analytic_caustics(surface):
     """128² samples through the cubic B-spline interpolant give the analytic surface's caustics
-    (same photons): caustic error < 1 %; Catmull-Rom (C¹) is worse."""
+    (same photons): caustic error < 0.1 %; Catmull-Rom (C¹) is worse."""
     kw = dict(resolution=64, photons_per_pixel=16)
     exact = ref.floor_caustics(surface, **kw)
     h = surface.sample(128)
     bic = ref.floor_caustics(h, **kw)
     cr = ref.floor_caustics(h, interpolant="catmull-rom", **kw)
     e_bic, e_cr = float(ref.caustic_error(bic, exact)), float(ref.caustic_error(cr, exact))
-    assert e_bic < 0.01, e_bic
+    assert e_bic < 1e-3, e_bic  # measured ~1e-11 (bump) and ~1e-12 (pool modes); Catmull-Rom 0.04
     assert e_bic < e_cr
     assert float(ref.relative_error(bic, exact)) < 0.002
 
