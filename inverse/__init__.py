@@ -1,1 +1,25 @@
 """inverse: fit wave inputs (droplets, heightfields) to caustic images with optimistix."""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+from .drops import DropFit as DropFit, default_schedule as default_schedule, fit_drops as fit_drops
+from .losses import (
+    caustic_error as caustic_error,
+    loss as loss,
+    residual as residual,
+    ssim_psnr as ssim_psnr,
+)
+from .model import drop_heights as drop_heights, render_drops as render_drops
+from .optics import Optics as Optics
+from .params import Bounds as Bounds, constrain as constrain, unconstrain as unconstrain
+from .targets import (
+    load_target as load_target,
+    logo_target as logo_target,
+    prepare_target as prepare_target,
+    synthetic_target as synthetic_target,
+)
+
+try:
+    __version__ = _version("jaxcaustics")
+except PackageNotFoundError:  # pragma: no cover
+    __version__ = "0.0.0"

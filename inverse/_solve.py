@@ -1,0 +1,107 @@
+"""An optimistix solve that also records the loss after every step (traced code).
+
+This is `optimistix`'s own iteration (`solver.init`, `step`, `terminate`, `postprocess`, the
+documented `AbstractIterativeSolver` interface) in a `lax.while_loop` with a loss buffer, so
+a fit can report its convergence history. Least-squares solvers (Levenberg–Marquardt,
+Gauss–Newton) see the residual vector, minimisers (BFGS) the scalar `sum(residual²)`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
+
+
+def make_solver(solver, rtol: float, atol: float):
+    """A solver name (`SOLVERS`) → an optimistix solver; a solver instance passes through."""
+    if isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        return solver
+    if solver == "levenberg-marquardt":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if solver == "gauss-newton":
+        return optx.GaussNewton(rtol=rtol, atol=atol)
+    if solver == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise ValueError(f"solver must be one of {SOLVERS} or an optimistix solver, got {solver!r}")
+
+
+def is_minimiser(solver) -> bool:
+    return isinstance(solver, optx.AbstractMinimiser)
+
+
+def solve(solver, residual, y0, args, max_steps: int):
+    """Minimise `sum(residual(y, args)²)` from `y0`.
+
+    **Returns:** `(y, status, steps, history)`: the solution; `status` an int32 (0 successful,
+    1 max steps reached, 2 non-finite, 3 other failure); the number of steps; the loss
+    `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded.
+    """
+    if is_minimiser(solver):
+
+        def fn(y, a):
+            r = residual(y, a)
+            return jnp.sum(r * r), None
+    else:
+
+        def fn(y, a):
+            return residual(y, a), None
+
+    def value(y):
+        r = residual(y, args)
+        return jnp.sum(r * r)
+
+    options, tags = {}, frozenset()
+    f_struct = jax.eval_shape(lambda: fn(y0, args)[0])
+    state = solver.init(fn, y0, args, options, f_struct, None, tags)
+    dyn0, static = eqx.partition(state, eqx.is_array)
+    term0, result0 = solver.terminate(fn, y0, args, options, state, tags)
+    history = jnp.full((max_steps + 1,), jnp.nan, y0.dtype).at[0].set(value(y0))
+    ok = optx.RESULTS.successful
+
+    def cond(carry):
+        _, k, _, term, result, _ = carry
+        return (~term) & (result == ok) & (k < max_steps)
+
+    def body(carry):
+        y, k, dyn, _, _, hist = carry
+        st = eqx.combine(static, dyn)
+        new_y, st, _ = solver.step(fn, y, args, options, st, tags)
+        term, result = solver.terminate(fn, y, args, options, st, tags)
+        finite = jnp.all(jnp.isfinite(new_y))
+        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+        dyn, _ = eqx.partition(st, eqx.is_array)
+        hist = hist.at[k + 1].set(value(new_y))
+        return new_y, k + 1, dyn, term, result, hist
+
+    carry = (y0, jnp.array(0), dyn0, term0, result0, history)
+    y, k, dyn, term, result, history = jax.lax.while_loop(cond, body, carry)
+    st = eqx.combine(static, dyn)
+    y, _, _ = solver.postprocess(fn, y, None, args, options, st, tags, result)
+    status = jnp.where(
+        result == ok,
+        jnp.where(term, 0, 1),
+        jnp.where(result == optx.RESULTS.nonfinite, 2, 3),
+    ).astype(jnp.int32)
+    return y, status, k, history
+
+
+STATUS = ("successful", "max_steps_reached", "nonfinite", "failed")
+"""Names of `solve`'s status codes."""
+
+
+def blur_matrix(resolution: int, sigma: float, dtype) -> jnp.ndarray:
+    """`(R, R)` Gaussian blur (σ in pixels, rows summing to 1, edge renormalised): `B @ img @ Bᵀ`."""
+    if sigma <= 0:
+        return jnp.eye(resolution, dtype=dtype)
+    i = jnp.arange(resolution, dtype=dtype)
+    w = jnp.exp(-0.5 * ((i[:, None] - i[None, :]) / sigma) ** 2)
+    return w / jnp.sum(w, axis=1, keepdims=True)
+
+
+def blur(image, matrix):
+    """Apply a separable `blur_matrix` to an `(R, R)` image."""
+    return matrix @ image @ matrix.T

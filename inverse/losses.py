@@ -1,0 +1,60 @@
+"""Image losses and fit metrics.
+
+A residual is what least-squares solvers see; the loss is its mean square:
+`loss = mean(residual²)` over the `R²` pixels.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+PSNR_CAP = 100.0
+"""PSNR (dB) reported for an exact match (scikit-image returns inf)."""
+
+
+def normalise(image: jnp.ndarray) -> jnp.ndarray:
+    """`image / mean(image)` (a black image stays black instead of NaN)."""
+    m = jnp.mean(image)
+    return image / jnp.where(m > 0, m, 1.0)
+
+
+def residual(image, target, *, brightness_independent: bool = True) -> jnp.ndarray:
+    """Pixel residual `(R²,)` scaled by `1/R` so that `sum(residual²) = mean((a − b)²)`.
+
+    With `brightness_independent` it is `image/mean(image) − target/mean(target)` (Mitsuba 3's
+    caustic loss), otherwise `image − target`.
+    """
+    if brightness_independent:
+        image, target = normalise(image), normalise(target)
+    d = (image - target).ravel()
+    return d / jnp.sqrt(jnp.asarray(d.size, d.dtype))
+
+
+def loss(image, target, *, brightness_independent: bool = True) -> jnp.ndarray:
+    """Scalar `mean((a − b)²)` (with the brightness-independent normalisation by default)."""
+    r = residual(image, target, brightness_independent=brightness_independent)
+    return jnp.sum(r * r)
+
+
+def caustic_error(image, target) -> float:
+    """The design card's relative caustic error `‖a − b‖₂ / ‖b − 1‖₂`."""
+    a, b = np.asarray(image, np.float64), np.asarray(target, np.float64)
+    den = np.linalg.norm(b - 1)
+    return float(np.linalg.norm(a - b) / den) if den > 0 else float(np.linalg.norm(a - b))
+
+
+def ssim_psnr(image, target) -> tuple[float, float]:
+    """SSIM and PSNR (dB, capped at `PSNR_CAP`) of `image` against `target` (scikit-image).
+
+    The data range is the target's (at least 1e-6, so a constant target is well defined).
+    """
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    a, b = np.asarray(image, np.float64), np.asarray(target, np.float64)
+    data_range = max(float(b.max() - b.min()), 1e-6)
+    win = min(7, a.shape[0] - (1 - a.shape[0] % 2))
+    ssim = float(structural_similarity(b, a, data_range=data_range, win_size=max(win, 3)))
+    mse = float(np.mean((a - b) ** 2))
+    psnr = PSNR_CAP if mse == 0 else float(peak_signal_noise_ratio(b, a, data_range=data_range))
+    return ssim, min(psnr, PSNR_CAP)
