@@ -11,12 +11,16 @@ old area / new area, as in the paper, but accumulated energy-conservingly: overl
 footprints (folds, caustic cusps) add up, degenerate footprints stay finite, and the total flux
 is conserved exactly up to what leaves the floor square.
 
-The footprint is integrated by quadrature: `samples × samples` points per cell at the sub-cell
-centres, placed on the footprint by bilinear interpolation of the corners' floor hits, each
-splatted bilinearly (tent filter) into the `(R, R)` map. When `N·samples` is a multiple of `R`
-the points of flat water fall on a lattice that the tent filter sums exactly: flat water gives
-exactly 1.0. Splat weights that fall past the floor's edge are folded back onto the edge pixel
-(points inside the floor square keep all their flux); points outside the square are lost.
+Two ways to deposit a footprint's flux (the static `method`):
+
+- `"box"` (default): each cell's footprint becomes the axis-aligned rectangle of its mean
+  extents, integrated exactly against the pixel boxes (`jaxcaustics.footprint.box_splat`).
+  Flat water is exactly 1.0 for any `N` and `R`, nothing aliases, and what lands outside the
+  floor square is lost exactly. `samples > 1` first subdivides each cell bilinearly.
+- `"points"`: `samples × samples` quadrature points per cell at the sub-cell centres, each
+  splatted bilinearly (tent filter). Cheaper per point, but the point lattice aliases against
+  the pixels where footprints are stretched; flat water is exactly 1.0 only when `N·samples`
+  is a multiple of `R`. Splat weights past the floor's edge are folded back onto the edge pixel.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
-from ._checks import check_positive, check_square_field
+from ._splat import splat_cells
+from .footprint import box_weights, deposit
+from ._checks import check_choice, check_positive, check_square_field
 from .optics import (
     DEFAULT_IOR,
     check_ior,
@@ -39,14 +45,18 @@ from .optics import (
 )
 
 DEFAULT_LIGHT = (0.0, -1.0, 0.0)
+METHODS = ("box", "points")
 
 
-def default_samples(n: int, resolution: int) -> int:
-    """Quadrature points per cell side: at least one per map pixel, flat water exact.
+def default_samples(n: int, resolution: int, method: str = "points") -> int:
+    """Subdivisions per cell side: 1 for `"box"`; for `"points"` at least one point per map
+    pixel, with flat water exact where possible:
 
     The smallest multiple of `R / gcd(N, R)` that is `≥ ceil(R / N)` (so `N·samples` is a
     multiple of `R`), unless that exceeds `4·ceil(R / N)`; then `ceil(R / N)`.
     """
+    if method == "box":
+        return 1
     need = -(-resolution // n)
     lattice = resolution // math.gcd(n, resolution)
     exact = lattice * -(-need // lattice)
@@ -79,24 +89,34 @@ def _refract_corners(height, depth, ior, light, fresnel: bool):
     dtype = height.dtype
     h, gx, gz = water_corners(height)
     coords = -1.0 + jnp.arange(n + 1, dtype=dtype) * grid.spacing(n)
-    z, x = jnp.meshgrid(coords, coords, indexing="ij")
-    normal = jnp.stack([-gx, jnp.ones_like(gx), -gz], -1) / jnp.sqrt(1 + gx * gx + gz * gz)[..., None]
-    t, cos_i, cos_t = refract(light, normal, ior)
+    z, x = coords[:, None], coords[None, :]
+    # `optics.refract` written out per component: (…, 3) vectors and their dot products
+    # become reductions that XLA CPU runs slowly, forward and (worse) backward.
+    lx, ly, lz = light[0], light[1], light[2]
+    inv = 1.0 / jnp.sqrt(1 + gx * gx + gz * gz)
+    nx, ny, nz = -gx * inv, inv, -gz * inv  # unit normal (-gx, 1, -gz)/|…|
+    eta = 1.0 / ior
+    cos_i = -(lx * nx + ly * ny + lz * nz)
+    sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
+    cos_t = jnp.sqrt(1.0 - sin_t2)
+    k = eta * cos_i - cos_t
+    tx, ty, tz = eta * lx + k * nx, eta * ly + k * ny, eta * lz + k * nz
     # Rays leaving the surface level or upward never reach the floor: they are lost.
-    down = t[..., 1] < 0
-    ty = jnp.where(down, t[..., 1], -1.0)
-    s = (-depth - h) / ty
+    down = ty < 0
+    s = (-depth - h) / jnp.where(down, ty, -1.0)
     hits = down & (s > 0)
-    floor_x = x + s * t[..., 0]
-    floor_z = z + s * t[..., 2]
+    floor_x = x + s * tx
+    floor_z = z + s * tz
     # Where the ray through the corner crossed y = 0 (the beam's entry plane).
-    entry_x = x - h / light[1] * light[0]
-    entry_z = z - h / light[1] * light[2]
+    entry_x = x - h / ly * lx
+    entry_z = z - h / ly * lz
     if fresnel:
         _, cos_i0, cos_t0 = refract(light, jnp.array([0.0, 1.0, 0.0], dtype), ior)
         trans = fresnel_transmittance(cos_i, cos_t, ior) / fresnel_transmittance(cos_i0, cos_t0, ior)
     else:
         trans = jnp.ones_like(h)
+    # Facets turned away from the sun (cos_i ≤ 0, self-shadowed) transmit nothing.
+    trans = jnp.where(cos_i > 0, jnp.maximum(trans, 0.0), 0.0)
     return (floor_x, floor_z), (entry_x, entry_z), trans, hits
 
 
@@ -122,20 +142,33 @@ def _subsample(corner_values, samples: int):
     return top + (bottom - top) * wz
 
 
-def splat(px, pz, weight, resolution: int):
-    """Bilinear (tent) splat of point fluxes into an `(R, R)` map.
+def _subdivide(corner_values, samples: int):
+    """Bilinear refinement of an `(N+1, N+1)` corner lattice to `(N·samples+1, N·samples+1)`."""
+    if samples == 1:
+        return corner_values
+    n = corner_values.shape[0] - 1
+    u = jnp.arange(n * samples + 1) / samples
+    i = jnp.minimum(jnp.floor(u).astype(jnp.int32), n - 1)
+    f = (u - i).astype(corner_values.dtype)
+    rows = corner_values[i] * (1 - f)[:, None] + corner_values[i + 1] * f[:, None]
+    return rows[:, i] * (1 - f)[None, :] + rows[:, i + 1] * f[None, :]
 
-    **Arguments:** `px, pz`, positions in pixel units (pixel `(i, j)`'s centre is at
-    `pz = i, px = j`; any equal shapes); `weight`, their flux in pixel areas; `resolution` R.
 
-    **Returns:** `(R, R)` flux per pixel. Points outside the map square
-    `[-0.5, R - 0.5]²` are dropped; weights past the edge pixels are folded back onto them,
-    so a point inside the square keeps all its flux.
+def _cell_mean(c):
+    return 0.25 * (c[:-1, :-1] + c[:-1, 1:] + c[1:, :-1] + c[1:, 1:])
+
+
+def point_weights(px, pz, weight, resolution: int):
+    """Bilinear (tent) splat taps of points in pixel units (any equal shapes).
+
+    **Returns:** `(base, taps)`: the flat index `i·R + j` of each point's upper-left pixel
+    (int32) and its four tap weights `(4, …)` for `base, base + 1, base + R, base + R + 1`.
+    Points outside the map square `[-0.5, R - 0.5]²` get zero weights; weights past the edge
+    pixels are folded back onto them, so a point inside the square keeps all its flux.
     """
     r = resolution
-    px, pz, w = px.ravel(), pz.ravel(), weight.ravel()
     inside = (px >= -0.5) & (px <= r - 0.5) & (pz >= -0.5) & (pz <= r - 0.5)
-    w = jnp.where(inside, w, 0.0)
+    w = jnp.where(inside, weight, 0.0)
     px = jnp.clip(px, 0, r - 1)
     pz = jnp.clip(pz, 0, r - 1)
     j0 = jnp.minimum(jnp.floor(px), r - 2)
@@ -143,47 +176,94 @@ def splat(px, pz, weight, resolution: int):
     fx, fz = px - j0, pz - i0
     base = i0.astype(jnp.int32) * r + j0.astype(jnp.int32)
     w_top, w_bottom = w * (1 - fz), w * fz
-    flux = jnp.zeros((r * r,), w.dtype)
-    flux = flux.at[base].add(w_top * (1 - fx))
-    flux = flux.at[base + 1].add(w_top * fx)
-    flux = flux.at[base + r].add(w_bottom * (1 - fx))
-    flux = flux.at[base + r + 1].add(w_bottom * fx)
+    return base, jnp.stack([w_top * (1 - fx), w_top * fx, w_bottom * (1 - fx), w_bottom * fx])
+
+
+def deposit_points(base, taps, resolution: int):
+    """Add the taps of `point_weights` into an `(R, R)` map."""
+    r = resolution
+    flux = jnp.zeros((r * r,), taps.dtype)
+    for offset, tap in zip((0, 1, r, r + 1), taps):
+        flux = flux.at[(base + offset).ravel()].add(tap.ravel())
     return flux.reshape(r, r)
 
 
-def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool):
+def splat(px, pz, weight, resolution: int):
+    """Bilinear (tent) splat of point fluxes into an `(R, R)` map.
+
+    **Arguments:** `px, pz`, positions in pixel units (pixel `(i, j)`'s centre is at
+    `pz = i, px = j`; any equal shapes); `weight`, their flux in pixel areas; `resolution` R.
+
+    **Returns:** `(R, R)` flux per pixel (see `point_weights` for the edges).
+    """
+    return deposit_points(*point_weights(px, pz, weight, resolution), resolution)
+
+
+def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
+    """Per corner: floor hits in pixel units, transmittance, landing weight; per cell: entry area."""
+    (fx, fz), (ex, ez), trans, hits = _refract_corners(height, depth, ior, light, fresnel)
+    pixel = grid.spacing(resolution)
+    px = (fx + 1.0) / pixel - 0.5
+    pz = (fz + 1.0) / pixel - 0.5
+    # Beam cross-section of each cell in pixel areas; back-facing (self-shadowed) cells: none.
+    entry = jnp.maximum(_cell_area(ex, ez), 0.0) / (pixel * pixel)
+    return px, pz, trans, jnp.where(hits, trans, 0.0), entry
+
+
+def _materialized(fn, predicate, *args):
+    """`fn(*args)`, computed once into buffers that later kernels read.
+
+    XLA duplicates cheap elementwise producers into every consumer (and drops
+    `optimization_barrier` on CPU); recomputed copies may round differently, and a pixel
+    index floored in one copy then disagrees with the weights computed in another. A
+    conditional is a boundary XLA does not fuse across; `predicate` is true for valid input.
+    """
+    shapes = jax.eval_shape(fn, *args)
+    zeros = lambda *_: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+    return jax.lax.cond(predicate, fn, zeros, *args)
+
+
+def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool, method: str):
     """Traced core for one scalar `ior`: `(map (R, R), transmitted flux, landed flux)`.
 
     Fluxes are world areas of flat-water-equivalent irradiance.
     """
     light = unit(jnp.asarray(light_dir, height.dtype))
-    (fx, fz), (ex, ez), trans, hits = _refract_corners(height, depth, ior, light, fresnel)
-    # Beam cross-section of each cell; back-facing (self-shadowed) cells receive nothing.
-    entry_area = jnp.maximum(_cell_area(ex, ez), 0.0)
-    pixel = grid.spacing(resolution)
-    # Pixel coordinates at the corners (bilinear interpolation commutes with this affine map).
-    px = (fx + 1.0) / pixel - 0.5
-    pz = (fz + 1.0) / pixel - 0.5
-    cell_weight = entry_area / (samples * samples * pixel * pixel)
-    weight = cell_weight * _subsample(jnp.where(hits, trans, 0.0), samples)
-    image = splat(_subsample(px, samples), _subsample(pz, samples), weight, resolution)
-    transmitted = jnp.sum(cell_weight * _subsample(trans, samples)) * pixel * pixel
-    landed = jnp.sum(image) * pixel * pixel
-    return image, transmitted, landed
+    fields = lambda h, d, i, l: _corner_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
+    px, pz, trans, landing, entry = _materialized(fields, depth > 0, height, depth, ior, light)
+    pixel_area = grid.spacing(resolution) ** 2
+    if method == "box":
+        flux = jnp.repeat(jnp.repeat(entry * _cell_mean(landing), samples, 0), samples, 1)
+        taps = -(-resolution // (height.shape[-1] * samples)) + 2
+        weights = _materialized(
+            lambda x, z: box_weights(_subdivide(x, samples), _subdivide(z, samples), taps, resolution),
+            depth > 0, px, pz,
+        )
+        image = deposit(*weights, flux / samples**2, resolution)
+        transmitted = jnp.sum(entry * _cell_mean(trans))
+    else:
+        # = splat(_subsample(px), _subsample(pz), entry/S² · _subsample(landing)), fast
+        # (`_splat.splat_cells`: points materialised per sub-cell pattern, custom JVP).
+        image = splat_cells(px, pz, landing, entry / samples**2, samples, resolution)
+        # The sub-cell centres are symmetric: their bilinear weights sum to S²/4 per corner.
+        transmitted = jnp.sum(entry * _cell_mean(trans))
+    return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
 
 
-def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel):
-    core = lambda i: _floor_map(height, depth, i, light_dir, resolution, samples, fresnel)  # noqa: E731
+def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel, method="box"):
+    core = lambda i: _floor_map(height, depth, i, light_dir, resolution, samples, fresnel, method)  # noqa: E731
     if jnp.ndim(ior) == 0:
         return core(ior)
     image, entering, landed = jax.vmap(core)(ior)
     return jnp.moveaxis(image, 0, -1), entering, landed
 
 
-_floor_caustics_jit = jax.jit(_floor_caustics, static_argnames=("resolution", "samples", "fresnel"))
+_floor_caustics_jit = jax.jit(
+    _floor_caustics, static_argnames=("resolution", "samples", "fresnel", "method")
+)
 
 
-def _prepare(height, depth, ior, light_dir, resolution, samples):
+def _prepare(height, depth, ior, light_dir, resolution, samples, method):
     """Check arguments before any work; return arrays in a common float dtype and statics."""
     if np.ndim(height) != 2:
         raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
@@ -198,7 +278,8 @@ def _prepare(height, depth, ior, light_dir, resolution, samples):
     if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
     resolution = int(resolution)
-    samples = default_samples(n, resolution) if samples is None else samples
+    check_choice("method", method, METHODS)
+    samples = default_samples(n, resolution, method) if samples is None else samples
     if isinstance(samples, bool) or int(samples) != samples or samples < 1:
         raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
     height = jnp.asarray(height)
@@ -224,6 +305,7 @@ def floor_caustics(
     resolution: int | None = None,
     fresnel: bool = True,
     samples: int | None = None,
+    method: str = "box",
 ):
     """Caustics that the water throws on a flat pool floor (the paper's area-ratio method).
 
@@ -235,15 +317,19 @@ def floor_caustics(
     - `light_dir`: `(3,)` sun direction (the way light travels, pointing down), any length.
     - `resolution`: static R of the `(R, R)` floor map over `x, z ∈ [-1, 1]`; default N.
     - `fresnel`: static; include Fresnel transmittance (relative to flat water's).
-    - `samples`: static quadrature points per water-cell side; default `default_samples(N, R)`
-      (more points: less aliasing where footprints grow, slower).
+    - `samples`: static subdivisions per water-cell side; default `default_samples(N, R,
+      method)` (more: finer footprints, slower).
+    - `method`: static, `"box"` (default; exact-area rectangles) or `"points"` (tent-splatted
+      quadrature points); see the module docstring.
 
     **Returns:** `(R, R)` floor irradiance relative to what flat water gives a lit point
     (flat water → exactly 1.0, 0 where no light arrives), or `(R, R, 3)` for a 3-vector `ior`.
     Differentiable in `height`, `depth`, `ior` and `light_dir`; vmap-able over heights.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples)
-    return _floor_caustics_jit(*args[:4], resolution=args[4], samples=args[5], fresnel=fresnel)[0]
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method)
+    return _floor_caustics_jit(
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
+    )[0]
 
 
 def floor_flux(
@@ -255,6 +341,7 @@ def floor_flux(
     resolution: int | None = None,
     fresnel: bool = True,
     samples: int | None = None,
+    method: str = "box",
 ):
     """The flux budget of `floor_caustics` (same arguments).
 
@@ -263,8 +350,8 @@ def floor_flux(
     vertical light without Fresnel), and what lands on the floor square. `entering − landed`
     left the floor square or never reached the floor. Per channel for a 3-vector `ior`.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples)
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method)
     _, entering, landed = _floor_caustics_jit(
-        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
     )
     return entering, landed
