@@ -1,0 +1,353 @@
+"""`jaxcaustics bench caustics`: run time against error of `floor_caustics`.
+
+For water `N` and map `R` (and each method option: the splat `method` where the library has
+several, `samples` at its default and twice it), the table gives the median time per call
+after jit (float32, 2 CPU cores here), compile times apart, the reverse-mode gradient (with
+respect to the heights, of `sum(map²)`) as a multiple of the forward call, and the caustic
+error `‖a − b‖ / ‖b − 1‖` (plain relative L2 `‖a − b‖ / ‖b‖` beside it) against the exact
+photon tracer `jaxcaustics.reference.floor_caustics`, averaged over the default test suite
+(`jaxcaustics.surfaces.default_suite`, flat water left out: its modulation is zero).
+
+Inputs: the fast method sees each surface sampled at `N` cell centres; the reference traces
+the analytic surface (the droplets, which exist only as simulated heights, through the
+bicubic interpolant of the finest `N` run). The reference is one map per surface at the
+largest `R`, box-downsampled to the smaller ones (a pixel is the mean irradiance over its
+square, so this is exact), traced twice with different seeds: their mean is the reference, and
+half their difference estimates its own noise, reported per `R` beside the errors (and
+subtracted in quadrature in `caustic_error_denoised`). Reference maps are cached under
+`<out>/caustics_reference/`.
+
+The plot `<out>/caustics.png` shows time against caustic error, log-log, one dot per
+configuration (colour by method and samples), the Pareto front joined by a line, labels
+`N/R`; `<out>/caustics.json` holds every number.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SIZES_N, SIZES_R = (64, 128, 256, 512), (128, 256, 512, 1024)
+QUICK_N, QUICK_R = (32, 64), (64, 128)
+PHOTONS, QUICK_PHOTONS = 256, 16  # per pixel at the largest R, per seed
+SEEDS = (0, 1)
+TIME_BUDGET_S, QUICK_TIME_BUDGET_S = 0.6, 0.15  # per configuration and measurement
+
+
+def _timeit(fn, arg, budget, min_reps=3, max_reps=40):
+    times = []
+    start = time.perf_counter()
+    while len(times) < max_reps and (len(times) < min_reps or time.perf_counter() - start < budget):
+        t0 = time.perf_counter()
+        fn(arg).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), len(times)
+
+
+def _compile(fn, arg):
+    t0 = time.perf_counter()
+    fn(arg).block_until_ready()
+    return time.perf_counter() - t0
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _methods():
+    """`[(method or None, label)]`: the splat methods `floor_caustics` offers."""
+    from jaxcaustics import caustics
+
+    if "method" in inspect.signature(caustics.floor_caustics).parameters:
+        return list(getattr(caustics, "METHODS", ("points",)))
+    return [None]
+
+
+def _default_samples(n, r, method):
+    from jaxcaustics import caustics
+
+    if method is None:
+        return caustics.default_samples(n, r)
+    return caustics.default_samples(n, r, method)
+
+
+def _suite(n_fine):
+    """name → (analytic surface for the reference, `f(n)` → heights sampled at n)."""
+    from jaxcaustics import surfaces
+
+    out = {}
+    for name, s in surfaces.default_suite(n_fine).items():
+        if name == "flat":
+            continue
+        if not isinstance(s, surfaces.Surface):  # simulated heights: bicubic of the fine run
+            s = surfaces.Sampled(s) if hasattr(surfaces, "Sampled") else _sampled(s)
+        out[name] = s
+    return out
+
+
+def _sampled(heights):
+    from jaxcaustics import surfaces
+
+    for obj in vars(surfaces).values():
+        if isinstance(obj, type) and issubclass(obj, surfaces.Surface):
+            params = inspect.signature(obj.__init__).parameters
+            if "heights" in params:
+                return obj(heights)
+    raise RuntimeError("jaxcaustics.surfaces has no sampled-heights Surface")
+
+
+def _reference(surfaces_, r, photons, cache: Path, quiet=False):
+    """name → (mean map (r, r), noise map estimate) at resolution r, cached."""
+    from jaxcaustics import reference
+
+    cache.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for name, s in surfaces_.items():
+        maps = []
+        for seed in SEEDS:
+            path = cache / f"{name}_R{r}_P{photons}_s{seed}.npy"
+            if path.exists():
+                maps.append(np.load(path))
+                continue
+            t0 = time.perf_counter()
+            m = np.asarray(reference.floor_caustics(s, resolution=r, photons_per_pixel=photons, seed=seed))
+            fd, tmp = tempfile.mkstemp(dir=cache, suffix=".npy")
+            os.close(fd)
+            np.save(tmp, m)
+            os.replace(tmp, path)
+            if not quiet:
+                print(f"  reference {name} R={r} P={photons} seed={seed}: {time.perf_counter() - t0:.1f} s", flush=True)
+            maps.append(m)
+        a, b = (m.astype(np.float64) for m in maps)
+        out[name] = (0.5 * (a + b), 0.5 * (a - b))
+    return out
+
+
+def _box(a, f):
+    if f == 1:
+        return a
+    r = a.shape[0] // f
+    return a.reshape(r, f, r, f).mean(axis=(1, 3))
+
+
+def _pareto(points):
+    """Indices of the points not dominated in (time, error) (both lower is better)."""
+    front = []
+    for i, (t, e) in enumerate(points):
+        if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for j, (t2, e2) in enumerate(points) if j != i):
+            front.append(i)
+    return sorted(front, key=lambda i: points[i][0])
+
+
+def _plot(rows, path: Path):
+    """Log-log time vs caustic error, Pareto front joined, points labelled N/R."""
+    from skimage.draw import disk, line_aa
+
+    import jaxcaustics as jc
+
+    w, h, margin = 1100, 800, 90
+    img = np.ones((h, w, 3), np.float32)
+    t = np.log10([r["time_s"] for r in rows])
+    e = np.log10([max(r["caustic_error"], 1e-6) for r in rows])
+    t0, t1 = np.floor(t.min()), np.ceil(t.max())
+    e0, e1 = np.floor(e.min()), np.ceil(e.max())
+    t1, e1 = max(t1, t0 + 1), max(e1, e0 + 1)
+
+    def xy(tt, ee):
+        x = margin + (tt - t0) / (t1 - t0) * (w - 2 * margin)
+        y = h - margin - (ee - e0) / (e1 - e0) * (h - 2 * margin)
+        return int(round(x)), int(round(y))
+
+    def seg(p, q, colour, width=1):
+        for d in range(-(width // 2), width // 2 + 1):
+            rr, cc, val = line_aa(p[1] + d, p[0], q[1] + d, q[0])
+            ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            img[rr[ok], cc[ok]] = (1 - val[ok, None]) * img[rr[ok], cc[ok]] + val[ok, None] * np.asarray(colour)
+
+    grey = (0.85, 0.85, 0.85)
+    for k in np.arange(t0, t1 + 1):  # decades
+        seg(xy(k, e0), xy(k, e1), grey)
+    for k in np.arange(e0, e1 + 1):
+        seg(xy(t0, k), xy(t1, k), grey)
+    seg(xy(t0, e0), xy(t1, e0), (0, 0, 0), 2)
+    seg(xy(t0, e0), xy(t0, e1), (0, 0, 0), 2)
+    palette = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
+               (0.58, 0.4, 0.74), (0.55, 0.34, 0.29)]
+    keys = sorted({r["option"] for r in rows})
+    colour = {k: palette[i % len(palette)] for i, k in enumerate(keys)}
+    front = _pareto(list(zip(t, e)))
+    for a, b in zip(front, front[1:]):
+        seg(xy(t[a], e[a]), xy(t[b], e[b]), (0.2, 0.2, 0.2), 3)
+    texts = []
+    for i, r in enumerate(rows):
+        x, y = xy(t[i], e[i])
+        rad = 9 if i in front else 6
+        if i in front:
+            rr, cc = disk((y, x), rad + 3, shape=(h, w))
+            img[rr, cc] = 0
+        rr, cc = disk((y, x), rad, shape=(h, w))
+        img[rr, cc] = colour[r["option"]]
+        if r["default"]:
+            rr, cc = disk((y, x), 3, shape=(h, w))
+            img[rr, cc] = 1
+        texts.append((x + 11, y + 5, f"{r['n']}/{r['r']}", 14, (0.1, 0.1, 0.1)))
+    for k in np.arange(t0, t1 + 1):
+        x, y = xy(k, e0)
+        texts.append((x - 25, y + 25, f"{1e3 * 10**k:g} ms", 16, (0, 0, 0)))
+    for k in np.arange(e0, e1 + 1):
+        x, y = xy(t0, k)
+        texts.append((8, y + 5, f"{100 * 10**k:g}%", 16, (0, 0, 0)))
+    texts.append((w // 2 - 160, h - 20, "time per call (forward, after jit)", 18, (0, 0, 0)))
+    texts.append((margin, 30, "floor_caustics: caustic error vs reference against run time", 20, (0, 0, 0)))
+    texts.append((margin, 55, "labels N/R; ringed: Pareto front; white dot: default samples", 16, (0, 0, 0)))
+    for i, k in enumerate(keys):
+        texts.append((w - 330, 90 + 24 * i, "o " + k, 18, colour[k]))
+    img = _render_text(img, texts)
+    jc.write_image(path, img)
+
+
+def _render_text(img, texts):
+    """Labels via OpenImageIO's `render_text` where it works; else the picture without them."""
+    try:
+        import OpenImageIO as oiio
+
+        buf = oiio.ImageBuf(oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.FLOAT))
+        buf.set_pixels(oiio.ROI(), np.ascontiguousarray(img))
+        for x, y, s, size, colour in texts:
+            if not oiio.ImageBufAlgo.render_text(buf, int(x), int(y), s, int(size), "", tuple(colour)):
+                return img
+        return np.asarray(buf.get_pixels(oiio.FLOAT)).reshape(img.shape)
+    except Exception:  # noqa: BLE001 - labels are a nicety
+        return img
+
+
+def main(args) -> int:
+    """Run the benchmark, print the table, write `<out>/caustics.json` and `caustics.png`."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcaustics import caustics
+
+    quick = bool(getattr(args, "quick", False))
+    out = Path(getattr(args, "out", None) or ".")
+    out.mkdir(parents=True, exist_ok=True)
+    ns, rs = (QUICK_N, QUICK_R) if quick else (SIZES_N, SIZES_R)
+    photons = QUICK_PHOTONS if quick else PHOTONS
+    budget = QUICK_TIME_BUDGET_S if quick else TIME_BUDGET_S
+    r_ref = max(rs)
+    started = time.perf_counter()
+
+    suite = _suite(max(ns))
+    print(f"reference: {len(suite)} surfaces at R={r_ref}, {len(SEEDS)} seeds × {photons} photons/pixel", flush=True)
+    ref = _reference(suite, r_ref, photons, out / "caustics_reference")
+    ref_noise = {}
+    for r in rs:
+        f = r_ref // r
+        ref_noise[r] = float(np.mean([
+            np.linalg.norm(_box(nz, f)) / np.linalg.norm(_box(m, f) - 1) for m, nz in ref.values()
+        ]))
+    heights = {n: {name: jnp.asarray(s.sample(n), jnp.float32) for name, s in suite.items()} for n in ns}
+
+    rows = []
+    methods = _methods()
+    header = (f"{'method':>7} {'N':>4} {'R':>5} {'S':>3} {'fwd ms':>8} {'grad×':>6} {'cmp fwd s':>9} "
+              f"{'cmp grad s':>10} {'caustic err':>11} {'rel L2':>8} {'ref noise':>9}")
+    print(header)
+    for method in methods:
+        for n in ns:
+            for r in rs:
+                s0 = _default_samples(n, r, method)
+                options = ((s0, True),) if quick else ((s0, True), (2 * s0, False))
+                for s, is_default in options:
+                    kw = dict(resolution=r, samples=s)
+                    if method is not None:
+                        kw["method"] = method
+                    fwd = jax.jit(lambda h, kw=kw: caustics.floor_caustics(h, **kw))
+                    h0 = heights[n]["sines_fold"]
+                    c_fwd = _compile(fwd, h0)
+                    t_fwd, reps = _timeit(fwd, h0, budget)
+                    row = dict(method=method or "default", n=n, r=r, samples=s, default=is_default,
+                               option=f"{method or 'default'} S={'default' if is_default else '2×default'}",
+                               time_s=t_fwd, reps=reps, compile_s=c_fwd)
+                    if is_default:
+                        grad = jax.jit(jax.grad(lambda h, kw=kw: jnp.sum(caustics.floor_caustics(h, **kw) ** 2)))
+                        row["compile_grad_s"] = _compile(grad, h0)
+                        t_grad, _ = _timeit(grad, h0, budget)
+                        row["grad_s"] = t_grad
+                        row["grad_multiple"] = t_grad / t_fwd
+                    errs, rels, per = [], [], {}
+                    for name, hn in heights[n].items():
+                        a = np.asarray(fwd(hn), np.float64)
+                        b, nz = ref[name]
+                        b = _box(b, r_ref // r)
+                        ce = float(np.linalg.norm(a - b) / np.linalg.norm(b - 1))
+                        re = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+                        noise = float(np.linalg.norm(_box(nz, r_ref // r)) / np.linalg.norm(b - 1))
+                        per[name] = dict(caustic_error=ce, relative_error=re, reference_noise=noise)
+                        errs.append(ce)
+                        rels.append(re)
+                    row["caustic_error"] = float(np.mean(errs))
+                    row["relative_error"] = float(np.mean(rels))
+                    row["caustic_error_denoised"] = float(np.mean([
+                        np.sqrt(max(p["caustic_error"] ** 2 - p["reference_noise"] ** 2, 0.0)) for p in per.values()
+                    ]))
+                    row["reference_noise"] = ref_noise[r]
+                    row["per_surface"] = per
+                    rows.append(row)
+                    g = f"{row['grad_multiple']:6.2f}" if "grad_multiple" in row else f"{'':>6}"
+                    cg = f"{row['compile_grad_s']:10.2f}" if "compile_grad_s" in row else f"{'':>10}"
+                    print(f"{row['method']:>7} {n:4d} {r:5d} {s:3d} {1e3 * t_fwd:8.2f} {g} {c_fwd:9.2f} {cg} "
+                          f"{100 * row['caustic_error']:10.2f}% {100 * row['relative_error']:7.3f}% "
+                          f"{100 * ref_noise[r]:8.2f}%", flush=True)
+
+    front = _pareto([(r["time_s"], r["caustic_error"]) for r in rows])
+    front_set = set(front)
+    for i, row in enumerate(rows):
+        row["pareto"] = i in front_set
+        # Distance from the front: the time the fastest configuration at least as accurate
+        # takes, relative to this one's (1 = on the front), and the error of the most
+        # accurate configuration at most as slow, relative to this one's.
+        faster = [rows[j]["time_s"] for j in front if rows[j]["caustic_error"] <= row["caustic_error"]]
+        better = [rows[j]["caustic_error"] for j in front if rows[j]["time_s"] <= row["time_s"]]
+        row["front_time_ratio"] = min(faster) / row["time_s"] if faster else 1.0
+        row["front_error_ratio"] = min(better) / row["caustic_error"] if better else 1.0
+    print("\nPareto front (time, caustic error):")
+    for i in front:
+        r = rows[i]
+        print(f"  {r['option']:>24} N={r['n']:4d} R={r['r']:5d} S={r['samples']:2d}: "
+              f"{1e3 * r['time_s']:8.2f} ms  {100 * r['caustic_error']:6.2f}%")
+    print("\nDefault settings against the front (time ratio: the front's time at ≤ this error / "
+          "this time; error ratio: the front's error at ≤ this time / this error):")
+    for r in rows:
+        if r["default"] and r["method"] in ("default", getattr(caustics, "METHODS", ("default",))[0]):
+            print(f"  N={r['n']:4d} R={r['r']:5d}: time ×{r['front_time_ratio']:.2f}, error ×{r['front_error_ratio']:.2f}"
+                  f"{'  (on the front)' if r['pareto'] else ''}")
+    result = dict(
+        quick=quick, sizes_n=list(ns), sizes_r=list(rs),
+        reference=dict(resolution=r_ref, photons_per_pixel=photons, seeds=list(SEEDS),
+                       noise_caustic_error_by_r={str(k): v for k, v in ref_noise.items()},
+                       surfaces=sorted(suite)),
+        device=str(jax.devices()[0]), dtype="float32", rows=rows,
+        pareto=[dict(option=rows[i]["option"], n=rows[i]["n"], r=rows[i]["r"], samples=rows[i]["samples"])
+                for i in front],
+        wall_s=time.perf_counter() - started,
+    )
+    _atomic_write(out / "caustics.json", json.dumps(result, indent=1))
+    _plot(rows, out / "caustics.png")
+    print(f"\nwrote {out / 'caustics.json'} and {out / 'caustics.png'} ({result['wall_s']:.0f} s)")
+    return 0
