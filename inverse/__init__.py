@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version as _version
 
 from .drops import DropFit as DropFit, default_schedule as default_schedule, fit_drops as fit_drops
+from .freeform import HeightfieldFit as HeightfieldFit, fit_heightfield as fit_heightfield
 from .losses import (
     caustic_error as caustic_error,
     loss as loss,
