@@ -323,3 +323,28 @@ def test_bad_arguments_are_refused(kwargs, match):
 def test_bad_heights_are_refused(height, match):
     with pytest.raises(ValueError, match=match):
         jc.floor_caustics(height)
+
+
+# --- against the exact photon tracer -------------------------------------------------------
+
+# Caustic error (‖a − b‖ / ‖b − 1‖) of the default method at 128² water → 64² map against the
+# reference tracer (1024 photons/pixel, same samples through its bicubic interpolant). Measured
+# 0.035 / 0.016 / 0.026 / 0.075 / 0.057; the bounds leave room for the reference's own noise
+# (seed-to-seed ≈ 0.01–0.03 on these maps) and nothing more.
+REFERENCE_BOUNDS = {"bump": 0.06, "bump_fold": 0.03, "sines_fold": 0.04, "droplet": 0.1, "droplet_fold": 0.08}
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE_BOUNDS))
+def test_matches_reference_tracer(name):
+    from jaxcaustics import metrics, reference, surfaces
+
+    n, r = 128, 64
+    surface = surfaces.default_suite(n)[name]
+    heights = jnp.asarray(surface.sample(n) if hasattr(surface, "sample") else surface)
+    exact = reference.floor_caustics(heights, resolution=r, photons_per_pixel=1024)
+    fast = jc.floor_caustics(heights, resolution=r)
+    assert float(metrics.caustic_error(fast, exact)) < REFERENCE_BOUNDS[name]
+    assert float(metrics.relative_error(fast, exact)) < 0.03
+    # The tent-splatted points are measurably worse on the same input.
+    points = jc.floor_caustics(heights, resolution=r, method="points")
+    assert float(metrics.caustic_error(points, exact)) > float(metrics.caustic_error(fast, exact))
