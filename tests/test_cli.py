@@ -135,3 +135,31 @@ def test_progress_bar_on_stderr(tmp_path, capsys):
     assert cli.main(["simulate", "--size", "16", "--steps", "4", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "simulate [" in err and "4/4" in err
+
+
+def test_simulate_writes_floor_caustics(tmp_path):
+    out, floor = tmp_path / "h.exr", tmp_path / "floor.exr"
+    args = ["simulate", "--size", "32", "--steps", "8", "--out", str(out), "--caustics", str(floor),
+            "--resolution", "48", "--depth", "0.5", "--quiet"]
+    assert cli.main(args) == 0
+    expect = jc.floor_caustics(_reference(32, 8).height, resolution=48, depth=0.5)
+    np.testing.assert_allclose(jc.read_image(floor), np.asarray(expect), **F32)
+    assert float(np.max(expect)) > 1.01  # the drops throw a visible caustic
+
+
+def test_simulate_caustic_frames(tmp_path):
+    out, floor = tmp_path / "h.png", tmp_path / "floor.png"
+    args = ["simulate", "--size", "16", "--steps", "4", "--save-every", "2", "--out", str(out),
+            "--caustics", str(floor), "--quiet"]
+    assert cli.main(args) == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["floor.png", "floor_0001.png", "floor_0002.png", "h.png", "h_0001.png", "h_0002.png"]
+
+
+def test_unwritable_caustics_output_fails_before_work(tmp_path, capsys):
+    out = tmp_path / "h.png"
+    args = ["simulate", "--size", "16", "--steps", "4", "--out", str(out),
+            "--caustics", str(tmp_path / "missing" / "floor.png"), "--quiet"]
+    assert cli.main(args) == 2
+    assert "missing" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
