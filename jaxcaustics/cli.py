@@ -149,7 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("levenberg-marquardt", "gauss-newton", "bfgs"))
     f.add_argument("--starts", type=int, default=4, help="random starts, batched with vmap")
     f.add_argument("--freeform", action="store_true", help="fit the heightfield itself")
-    f.add_argument("--iterations", type=int, default=200, help="freeform: iterations")
+    f.add_argument("--iterations", type=int, default=200, help="freeform: iterations per stage")
+    f.add_argument("--fit-time", action="store_true",
+                   help="also fit each drop's fall step (smooth relaxation)")
     f.add_argument("--out", required=True, help="fit.json (drops) or heights.exr (freeform)")
     f.add_argument("--plot", default=None, help="PNG: fitted caustic, target, convergence")
     f.add_argument("--seed", type=int, default=0)

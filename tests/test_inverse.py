@@ -1,0 +1,200 @@
+"""inverse: drop recovery, gradients through the pipeline, bad targets, the fit command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import inverse as inv
+import jaxcaustics as jc
+from inverse.bench import recovery
+from inverse.model import render_drops
+
+N, STEPS = 32, 15
+ONE = np.array([[0.2, -0.15, 0.12, 0.03]])
+TWO = np.array([[0.3, -0.3, 0.12, 0.03], [-0.35, 0.3, 0.1, -0.025]])
+FAST = dict(starts=1, schedule=((N, 0.0),), max_steps=40)
+
+
+def _perturbed(theta):
+    t = theta.copy()
+    t[:, :2] += np.array([0.04, -0.03])
+    t[:, 2] *= 1.15
+    t[:, 3] *= 0.85
+    return t
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "levenberg-marquardt", "bfgs"])
+def test_recovers_one_drop(solver):
+    target = inv.synthetic_target(ONE, N, STEPS)
+    fit = inv.fit_drops(target, 1, steps=STEPS, init=_perturbed(ONE), solver=solver, **FAST)
+    center_err, strength_err = recovery(ONE, fit.theta)
+    assert center_err < 0.02 and strength_err < 0.05, fit.theta
+    assert fit.ssim > 0.99 and fit.caustic_error < 0.05
+    assert fit.result in ("successful", "max_steps_reached")
+    assert np.all(np.isfinite(fit.history)) and fit.history[-1] < fit.history[0]
+    assert fit.iterations > 0 and fit.wall_time > 0
+
+
+def test_recovers_two_drops_from_auto_start():
+    target = inv.synthetic_target(TWO, N, STEPS)
+    fit = inv.fit_drops(target, 2, steps=STEPS, solver="gauss-newton", starts=2, max_steps=40)
+    center_err, strength_err = recovery(TWO, fit.theta)
+    assert center_err < 0.02 and strength_err < 0.05, fit.theta
+    assert fit.ssim > 0.99
+    np.testing.assert_allclose(fit.image, target / target.mean(), atol=0.02)
+    assert len(fit.stage_ends) == 2 and fit.start_losses.shape == (2,)
+
+
+def test_two_drops_from_perturbed_start():
+    target = inv.synthetic_target(TWO, N, STEPS)
+    fit = inv.fit_drops(target, 2, steps=STEPS, init=_perturbed(TWO), solver="gauss-newton", **FAST)
+    center_err, strength_err = recovery(TWO, fit.theta)
+    assert center_err < 0.02 and strength_err < 0.05, fit.theta
+
+
+def test_loss_gradient_through_simulate_and_caustics():
+    assert jnp.zeros(()).dtype == jnp.float64
+    n, steps = 16, 8
+    target = jnp.asarray(inv.synthetic_target(ONE, n, steps))
+    water, optics = jc.WaterParams(), inv.Optics()
+
+    @jax.jit
+    def f(theta):
+        img = render_drops(theta, n, steps, water, optics, n)
+        return inv.loss(img, target)
+
+    theta = jnp.asarray([[0.23, -0.11, 0.2, 0.03]])
+    check_grads(f, (theta,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+def test_fall_time_relaxation_is_continuous_and_differentiable():
+    n, steps = 16, 8
+    water, optics = jc.WaterParams(), inv.Optics()
+    f = jax.jit(lambda th: render_drops(th, n, steps, water, optics, n))
+    at = lambda tau: f(jnp.asarray([[0.1, 0.0, 0.2, 0.03, tau]]))  # noqa: E731
+    # integer fall times agree with the Drops schedule, and the relaxation is continuous
+    exact = inv.synthetic_target(jc.Drops([[0.1, 0.0]], 0.2, 0.03, [3]), n, steps)
+    np.testing.assert_allclose(at(3.0), exact, atol=1e-9)
+    np.testing.assert_allclose(at(3.0 - 1e-7), at(3.0), atol=1e-5)
+    g = jax.grad(lambda t: jnp.sum(at(t) ** 2))(2.5)
+    assert np.isfinite(g) and g != 0
+
+
+def test_constant_target_is_flat_water():
+    fit = inv.fit_drops(np.ones((N, N)), 1, steps=STEPS, solver="gauss-newton", **FAST)
+    assert np.all(np.isfinite(fit.theta)) and np.isfinite(fit.loss) and fit.loss < 1e-6
+    assert abs(fit.theta[0, 3]) < 1e-3 and np.isfinite(fit.ssim) and np.isfinite(fit.psnr)
+
+
+def test_zero_drops_is_well_defined():
+    target = inv.synthetic_target(ONE, N, STEPS)
+    fit = inv.fit_drops(target, 0, steps=STEPS)
+    assert fit.theta.shape == (0, 4) and fit.iterations == 0 and np.isfinite(fit.loss)
+    assert fit.loss == pytest.approx(np.mean((target / target.mean() - 1) ** 2))
+
+
+@pytest.mark.parametrize(
+    "target, match",
+    [
+        (np.ones((16, 20)), "square"),
+        (np.ones(16), "shape"),
+        (np.ones((16, 16, 2)), "channels"),
+        (np.where(np.eye(16) > 0, np.nan, 1.0), "finite"),
+        (-np.ones((16, 16)), "non-negative"),
+        (np.zeros((16, 16)), "positive mean"),
+    ],
+)
+def test_bad_targets_raise_naming_the_argument(target, match):
+    with pytest.raises(ValueError, match=match) as e:
+        inv.fit_drops(target, 1, steps=5)
+    assert "target" in str(e.value)
+    with pytest.raises(ValueError, match=match):
+        inv.fit_heightfield(target)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n_drops=-1), "n_drops"),
+        (dict(steps=-1), "steps"),
+        (dict(solver="newton"), "solver"),
+        (dict(starts=0), "starts"),
+        (dict(init=np.zeros((2, 4))), "init"),
+        (dict(init=np.array([[0.0, 0.0, 0.1, 0.5]])), "strength"),
+    ],
+)
+def test_bad_arguments_raise(kwargs, match):
+    args = dict(n_drops=1, steps=5) | kwargs
+    with pytest.raises((ValueError, TypeError), match=match):
+        inv.fit_drops(np.ones((16, 16)), args.pop("n_drops"), **args)
+
+
+def test_targets_luminance_resample_and_normalise():
+    rgb = np.zeros((64, 64, 3))
+    rgb[..., 1] = 1.0
+    rgb[:32] *= 3.0
+    t = inv.prepare_target(rgb, 32)
+    assert t.shape == (32, 32) and t.mean() == pytest.approx(1.0)
+    assert t[:16].mean() == pytest.approx(3 * t[16:].mean())
+    logo = inv.logo_target(32)
+    assert logo.shape == (32, 32) and logo.mean() == pytest.approx(1.0) and logo.min() > 0
+
+
+def test_bounds_reparameterisation_round_trip():
+    b = inv.Bounds()
+    theta = jnp.asarray([[0.3, -0.5, 0.1, -0.02, 4.5]])
+    back = inv.constrain(inv.unconstrain(theta, b, 10), b, 10)
+    np.testing.assert_allclose(back, theta, rtol=1e-9, atol=1e-12)
+    wild = inv.constrain(jnp.asarray([[40.0, -40.0, 50.0, -50.0, 30.0]]), b, 10)
+    assert np.all(np.abs(wild[:, :2]) <= b.center)
+    assert b.radius[0] <= wild[0, 2] <= b.radius[1] and b.strength[0] <= wild[0, 3] <= b.strength[1]
+
+
+def test_fit_heightfield_logo_improves():
+    fit = inv.fit_heightfield(inv.logo_target(32), sizes=(16, 32), iterations=40)
+    assert fit.height.shape == (32, 32) and np.all(np.abs(fit.height) < 0.3)
+    assert np.all(np.isfinite(fit.history)) and fit.history[-1] < 0.5 * fit.history[0]
+    assert fit.iterations == 80 and len(fit.seconds_per_iteration) == 2 and fit.ssim > 0.3
+
+
+def test_cli_fit_writes_json_and_png(tmp_path):
+    from jaxcaustics import cli
+
+    target = inv.synthetic_target(ONE, 16, 8)
+    png = tmp_path / "target.png"
+    jc.write_image(png, target / 2)
+    out, plot = tmp_path / "fit.json", tmp_path / "fit.png"
+    rc = cli.main(["fit", str(png), "--drops", "1", "--steps", "8", "--size", "16", "--starts", "1",
+                   "--solver", "gauss-newton", "--out", str(out), "--plot", str(plot), "--quiet"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert len(data["drops"]) == 1 and np.isfinite(data["loss"]) and data["history"]
+    assert set(data["drops"][0]) == {"center", "radius", "strength", "step"}
+    img = jc.read_image(plot)
+    assert img.shape[0] == 32 and img.shape[1] > 3 * 32 - 10 and img.shape[2] == 3
+
+
+def test_cli_fit_bad_input_exits_2_before_work(tmp_path, capsys):
+    from jaxcaustics import cli
+
+    bad = tmp_path / "bad.png"
+    jc.write_image(bad, np.zeros((16, 16)))
+    assert cli.main(["fit", str(bad), "--out", str(tmp_path / "f.json")]) == 2
+    assert "positive mean" in capsys.readouterr().err
+    assert cli.main(["fit", str(tmp_path / "missing.png"), "--out", str(tmp_path / "f.json")]) == 2
+    assert cli.main(["fit", str(bad), "--out", str(tmp_path / "f.txt")]) == 2
+    assert not list(tmp_path.glob("*.json"))
+
+
+def test_jaxcaustics_does_not_import_inverse():
+    code = "import sys, jaxcaustics, jaxcaustics.cli; print('inverse' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "False", r.stderr
