@@ -319,8 +319,9 @@ def _drops_at(n, drops: Drops, t, dtype):
 
 
 # Steps per fused block. Measured on 2-core CPU (jaxcaustics bench water, float32): K = 3 is the
-# best at 256² and 1024²; K ≥ 6 is slower (XLA fuses the block into one loop that recomputes
-# the stencil cone) and, in float32, drifts from the single-step path by more than rounding.
+# best at 256² and 1024²; K ≥ 4 is slower (XLA fuses the block into loops that recompute the
+# stencil cone; optimisation barriers between steps are dropped by XLA CPU) and, in float32,
+# K ≥ 6 drifts from the single-step path by more than rounding.
 _FUSE = 3
 
 
@@ -329,66 +330,84 @@ def _ghost_pad(x, width: int, boundary):
 
     Reflecting (clamped) edges are a half-sample mirror (`mode="symmetric"`), periodic a wrap.
     """
+    if width == 0:
+        return x
     return jnp.pad(x, width, mode="wrap" if boundary == "periodic" else "symmetric")
 
 
-def _valid_step(h, v, k, lam):
-    """One update on the interior only: `(M, M)` fields give `(M − 2, M − 2)` (no padding).
+def _leapfrog_valid(hp, h, k, lam):
+    """One update in two-level form on the interior only.
 
-    Same operation order as `laplacian`, so it agrees with `_step` to rounding.
+    `h` is `(M, M)`, `hp` (the height before the last update) is `(M − 2 + 2j, …)` for any
+    `j ≥ 0` (only its centre is read). Returns `(h_centre, h_new)`, both `(M − 2, M − 2)`.
+    With `v = h − hp` this is `v ← λ(v + k·L h); h ← h + v` in the same operation order as
+    `_step`, so it agrees with it to rounding (only `v` is rounded once more, as `h − hp`).
     """
     c = h[1:-1, 1:-1]
-    v = lam * (v[1:-1, 1:-1] + k * (h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * c))
-    return c + v, v
+    o = (hp.shape[0] - c.shape[0]) // 2
+    if o:
+        hp = hp[o:-o, o:-o]
+    v = lam * ((c - hp) + k * (h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * c))
+    return c, c + v
 
 
-def _fused_steps(h, v, k, lam, boundary, count: int):
-    """`count` updates with one ghost padding (temporal blocking): no per-step pad or copy."""
-    h, v = _ghost_pad(h, count, boundary), _ghost_pad(v, count, boundary)
+def _leapfrog_steps(hp, h, k, lam, boundary, count: int):
+    """`count` updates with one ghost padding (temporal blocking): no per-step pad or copy.
+
+    Carries `(h_prev, h)`: one stencil and one output array per update (the `(h, v)` form
+    writes two). `h_prev` needs one ghost cell less than `h`.
+    """
+    hp, h = _ghost_pad(hp, count - 1, boundary), _ghost_pad(h, count, boundary)
     for _ in range(count):
-        h, v = _valid_step(h, v, k, lam)
-    return h, v
+        hp, h = _leapfrog_valid(hp, h, k, lam)
+    return hp, h
 
 
 def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     """`steps` updates from step index `t0`, adding scheduled drops; checkpointed in blocks.
 
-    Updates run in fused chunks of `_FUSE` steps (`_fused_steps`); a chunk with a drop falling
+    Runs in two-level (leapfrog) form: the carry is `(h_prev, h)` with `v = h − h_prev`
+    (converted on entry and exit); a drop adds to both levels, which leaves `v` unchanged.
+    Updates run in fused chunks of `_FUSE` steps (`_leapfrog_steps`); a chunk with a drop falling
     strictly inside it takes `_FUSE` single steps instead (`lax.cond`), a drop at its first step
     is added before it. Reverse-mode memory is `O(sqrt(steps))` states: the outer scan stores one
     state per block and each block's inner chunks are recomputed on the way back.
     """
+    if steps == 0:
+        return h, v
     n = h.shape[0]
     fuse = _FUSE if n >= _FUSE else 1
 
-    def drop_in(h, t):
+    def drop_in(c, t):
         if drops is None:
-            return h
-        return jax.lax.cond(
-            jnp.any(drops.step == t),
-            lambda h: h + _drops_at(n, drops, t, h.dtype).astype(h.dtype),
-            lambda h: h,
-            h,
-        )
+            return c
+        hp, h = c
+
+        def add(c):
+            d = _drops_at(n, drops, t, h.dtype).astype(h.dtype)
+            return c[0] + d, c[1] + d
+
+        return jax.lax.cond(jnp.any(drops.step == t), add, lambda c: c, (hp, h))
+
+    def one(c):
+        return _leapfrog_steps(*c, k, lam, boundary, 1)
 
     def single(carry, t):
-        h, v = carry
-        return _step(drop_in(h, t), v, k, lam, boundary)
+        return one(drop_in(carry, t))
 
     def chunk(carry, t):
         if fuse == 1:
             return single(carry, t)
-        h, v = carry
-        carry = (drop_in(h, t), v)
+        carry = drop_in(carry, t)
 
         def fast(c):
-            return _fused_steps(*c, k, lam, boundary, fuse)
+            return _leapfrog_steps(*c, k, lam, boundary, fuse)
 
         if drops is None:
             return fast(carry)
 
         def slow(c):
-            c = _step(*c, k, lam, boundary)
+            c = one(c)
             for j in range(1, fuse):
                 c = single(c, t + j)
             return c
@@ -399,7 +418,7 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     def run(carry, ts):
         return jax.lax.scan(lambda c, t: (chunk(c, t), None), carry, ts)[0]
 
-    carry = (h, v)
+    carry = (h - v, h)
     chunks, rest = divmod(steps, fuse)
     if chunks:
         block = max(1, int(math.isqrt(chunks)))
@@ -416,7 +435,8 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     if rest:
         ts = t0 + chunks * fuse + jnp.arange(rest, dtype=jnp.int32)
         carry = jax.lax.scan(lambda c, t: (single(c, t), None), carry, ts)[0]
-    return carry
+    hp, h = carry
+    return h, h - hp
 
 
 def _simulate(state, params, drops, start, steps: int, save_every: int | None):
