@@ -49,8 +49,8 @@ METHODS = ("box", "points")
 
 
 def default_samples(n: int, resolution: int, method: str = "points") -> int:
-    """Subdivisions per cell side: 1 for `"box"`; for `"points"` at least one point per map
-    pixel, with flat water exact where possible:
+    """Subdivisions per cell side: 1 for `"box"` (its windows grow with `R/N` instead); for
+    `"points"` at least one point per map pixel, with flat water exact where possible:
 
     The smallest multiple of `R / gcd(N, R)` that is `≥ ceil(R / N)` (so `N·samples` is a
     multiple of `R`), unless that exceeds `4·ceil(R / N)`; then `ceil(R / N)`.

@@ -19,6 +19,7 @@ intensity is low) are concentrated onto that width, conserving their flux.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 MIN_WIDTH = 1e-4
@@ -65,17 +66,22 @@ def box_weights(px, pz, taps: int, resolution: int):
 
 
 def deposit(i0, az, j0, ax, flux, resolution: int):
-    """Add `flux` (`(M, M)`, pixel areas) into the windows of `box_weights`: `(R, R)` map."""
+    """Add `flux` (`(M, M)`, pixel areas) into the windows of `box_weights`: `(R, R)` map.
+
+    One scatter-add per window pixel, in a `lax.scan` (compiles once, whatever the window).
+    """
     r = resolution
     taps = az.shape[0]
-    image = jnp.zeros((r, r), flux.dtype)
-    for di in range(taps):
+
+    def add(image, t):
+        di, dj = t // taps, t % taps
         row = jnp.clip(i0 + di, 0, r - 1)
-        fz = flux * az[di]
-        for dj in range(taps):
-            col = jnp.clip(j0 + dj, 0, r - 1)
-            image = image.at[row, col].add(fz * ax[dj])
-    return image
+        col = jnp.clip(j0 + dj, 0, r - 1)
+        return image.at[(row * r + col).ravel()].add((flux * az[di] * ax[dj]).ravel()), None
+
+    image = jnp.zeros((r * r,), flux.dtype)
+    image, _ = jax.lax.scan(add, image, jnp.arange(taps * taps))
+    return image.reshape(r, r)
 
 
 def box_splat(px, pz, flux, resolution: int, taps: int):
