@@ -1,4 +1,5 @@
-"""The fused (temporally blocked) water kernel agrees with single `step`s, and differentiates."""
+"""The fused (temporally blocked, two-level) water kernel agrees with single `step`s, and
+differentiates."""
 
 import jax
 import jax.numpy as jnp
@@ -89,3 +90,16 @@ def test_check_grads_through_fused_simulate(boundary):
     args = (state.height, jnp.asarray(0.45), jnp.asarray(0.99), drops.center[0],
             drops.strength[0])
     check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+def test_zero_steps_is_exact_and_velocity_roundtrips():
+    """The two-level carry `(h − v, h)` is not entered for 0 steps (bit-exact), and after
+    steps `v = h − h_prev` matches the single-step velocity to rounding even when `|v| ≪ |h|`."""
+    state = _state(16, jnp.float32)
+    out = jc.simulate(state, jc.WaterParams(), 0)
+    assert np.array_equal(out.height, state.height)
+    assert np.array_equal(out.velocity, state.velocity)
+    offset = jc.WaterState(state.height + 100.0, 1e-3 * state.velocity)
+    out = jc.simulate(offset, jc.WaterParams(), 7)
+    ref = _stepwise(offset, jc.WaterParams(), 7, None)
+    np.testing.assert_allclose(out.velocity, ref.velocity, rtol=0, atol=64 * 100 * 1.2e-7)
