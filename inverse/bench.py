@@ -5,7 +5,7 @@ apart, radius 0.08–0.2, |strength| 0.015–0.04 of random sign), each solver f
 matched-filter start. A fit succeeds when every true drop has a fitted one (optimal matching)
 within 0.02 world units with strength within 5 %. Wall times are per fit; the first fit of
 each drop count compiles and is reported apart (`compile_fits`), the median is over the rest.
-Results go to `<out>/inverse.json` (atomically) and a table on stdout.
+`--quick`: 4 targets with 1–2 drops on 48² water, a single stage. Results go to `<out>/inverse.json` (atomically) and a table on stdout.
 """
 
 from __future__ import annotations
@@ -49,12 +49,15 @@ def main(args) -> int:
     quick = bool(getattr(args, "quick", False))
     out = os.fspath(getattr(args, "out", "bench"))
     os.makedirs(out, exist_ok=True)
-    n, steps, count = (64, 30, 6) if quick else (128, 60, 20)
+    # --quick: 4 targets with 1-2 drops on 48² water, one full-resolution stage (the run is
+    # compile-bound: one compilation per solver, drop count and stage).
+    n, steps, count = (48, 24, 4) if quick else (128, 60, 20)
+    schedule = ((n, 0.0),) if quick else None
     solvers = SOLVERS
     targets = []
     for k in range(count):
         rng = np.random.default_rng(1000 + k)
-        m = 1 + k % 3
+        m = 1 + k % (2 if quick else 3)
         true = random_drops(rng, m)
         targets.append((true, inv.synthetic_target(true, n, steps)))
     report = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
@@ -66,7 +69,7 @@ def main(args) -> int:
         rows, seen = [], set()
         for k, (true, target) in enumerate(targets):
             m = true.shape[0]
-            fit = inv.fit_drops(target, m, steps=steps, solver=solver, seed=k)
+            fit = inv.fit_drops(target, m, steps=steps, solver=solver, seed=k, schedule=schedule)
             ce, se = recovery(true, fit.theta)
             rows.append({"drops": m, "success": bool(ce <= 0.02 and se <= 0.05),
                          "center_error": ce, "strength_error": se, "seconds": fit.wall_time,

@@ -54,8 +54,9 @@ def test_recovers_two_drops_from_auto_start():
 
 
 def test_two_drops_from_perturbed_start():
+    # Undamped Gauss-Newton overshoots from this start (a drop runs to the bounds): LM's damping.
     target = inv.synthetic_target(TWO, N, STEPS)
-    fit = inv.fit_drops(target, 2, steps=STEPS, init=_perturbed(TWO), solver="gauss-newton", **FAST)
+    fit = inv.fit_drops(target, 2, steps=STEPS, init=_perturbed(TWO), **FAST)
     center_err, strength_err = recovery(TWO, fit.theta)
     assert center_err < 0.02 and strength_err < 0.05, fit.theta
 
@@ -156,6 +157,7 @@ def test_bounds_reparameterisation_round_trip():
     wild = inv.constrain(jnp.asarray([[40.0, -40.0, 50.0, -50.0, 30.0]]), b, 10)
     assert np.all(np.abs(wild[:, :2]) <= b.center)
     assert b.radius[0] <= wild[0, 2] <= b.radius[1] and b.strength[0] <= wild[0, 3] <= b.strength[1]
+    assert 0 <= wild[0, 4] <= 9
 
 
 def test_fit_heightfield_logo_improves():
