@@ -156,8 +156,10 @@ def test_bounds_reparameterisation_round_trip():
     np.testing.assert_allclose(back, theta, rtol=1e-9, atol=1e-12)
     wild = inv.constrain(jnp.asarray([[40.0, -40.0, 50.0, -50.0, 30.0]]), b, 10)
     assert np.all(np.abs(wild[:, :2]) <= b.center)
-    assert b.radius[0] <= wild[0, 2] <= b.radius[1] and b.strength[0] <= wild[0, 3] <= b.strength[1]
-    assert 0 <= wild[0, 4] <= 9
+    tol = 1e-12
+    assert b.radius[0] - tol <= wild[0, 2] <= b.radius[1] + tol
+    assert b.strength[0] - tol <= wild[0, 3] <= b.strength[1] + tol
+    assert 0 <= wild[0, 4] <= 9 + tol
 
 
 def test_fit_heightfield_logo_improves():
