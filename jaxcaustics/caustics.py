@@ -33,7 +33,7 @@ import numpy as np
 
 from . import grid
 from ._splat import splat_cells
-from .footprint import box_weights, deposit
+from .footprint import box_splat
 from ._checks import check_choice, check_positive, check_square_field
 from .optics import (
     DEFAULT_IOR,
@@ -235,11 +235,11 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     if method == "box":
         flux = jnp.repeat(jnp.repeat(entry * _cell_mean(landing), samples, 0), samples, 1)
         taps = -(-resolution // (height.shape[-1] * samples)) + 2
-        weights = _materialized(
-            lambda x, z: box_weights(_subdivide(x, samples), _subdivide(z, samples), taps, resolution),
-            depth > 0, px, pz,
+        # Weights materialised inside `box_splat` (custom JVP: reverse mode is gathers).
+        image = box_splat(
+            _subdivide(px, samples), _subdivide(pz, samples), flux / samples**2, resolution, taps,
+            valid=(depth > 0) & (px[0, 0] == px[0, 0]),
         )
-        image = deposit(*weights, flux / samples**2, resolution)
         transmitted = jnp.sum(entry * _cell_mean(trans))
     else:
         # = splat(_subsample(px), _subsample(pz), entry/S² · _subsample(landing)), fast

@@ -15,9 +15,19 @@ against every pixel's box (separably: overlap along x × overlap along z). Then
 Rectangles are clipped to `taps − 1` pixels a side so that they always fit the `taps × taps`
 window of pixels each cell writes; wider footprints (strongly diverging light, where the
 intensity is low) are concentrated onto that width, conserving their flux.
+
+`box_splat` is fast in both modes of differentiation (XLA CPU): its `custom_jvp` tangent is
+linear in the tangents of the flux and of each rectangle's centre and width, with
+piecewise-constant coefficients computed once next to the weights (inside the same
+`lax.cond`, so the window indices and the weights come from one computation), and one
+scatter-add per window pixel in nested scans. Reverse mode therefore becomes a gather of
+the cotangent map per window pixel and elementwise products, not the transpose of the
+weights' clipping arithmetic.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -26,11 +36,24 @@ MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
 
 
-def _axis_weights(center, width, taps: int, resolution: int):
+def _materialized(fn, predicate, *args):
+    """`fn(*args)` computed once into buffers (a conditional XLA does not fuse across; see
+    `caustics._materialized`); where `predicate` is false, zeros (NaN for floats)."""
+    shapes = jax.eval_shape(fn, *args)
+
+    def fallback(*_):
+        fill = lambda s: jnp.full(s.shape, jnp.nan if jnp.issubdtype(s.dtype, jnp.floating) else 0, s.dtype)  # noqa: E731
+        return jax.tree.map(fill, shapes)
+
+    return jax.lax.cond(predicate, fn, fallback, *args)
+
+
+def _axis(center, width, taps: int, resolution: int, slopes: bool = False):
     """Overlap of `[center ± width/2]` with pixels `first … first + taps − 1`, per unit width.
 
     **Returns:** `(first, weights)`: the first pixel index (int32, same shape as `center`) and
-    `(taps, …)` fractions that sum to 1 (minus what lies outside `[−½, R − ½]`).
+    `(taps, …)` fractions that sum to 1 (minus what lies outside `[−½, R − ½]`); with
+    `slopes`, also `(d weights / d center, d weights / d width)`, each `(taps, …)`.
     """
     lo = center - 0.5 * width
     hi = center + 0.5 * width
@@ -38,10 +61,32 @@ def _axis_weights(center, width, taps: int, resolution: int):
     k = jnp.arange(taps, dtype=center.dtype).reshape((taps,) + (1,) * center.ndim)
     left = first + k - 0.5
     # Clip the rectangle to each pixel box [left, left + 1] and to the floor [−½, R − ½].
-    a = jnp.clip(lo, jnp.maximum(left, -0.5), jnp.minimum(left + 1.0, resolution - 0.5))
-    b = jnp.clip(hi, jnp.maximum(left, -0.5), jnp.minimum(left + 1.0, resolution - 0.5))
-    weights = jnp.maximum(b - a, 0.0) / width
-    return first.astype(jnp.int32), weights
+    pix_lo = jnp.maximum(left, -0.5)
+    pix_hi = jnp.minimum(left + 1.0, resolution - 0.5)
+    a = jnp.clip(lo, pix_lo, pix_hi)
+    b = jnp.clip(hi, pix_lo, pix_hi)
+    inv = 1.0 / width
+    weights = jnp.maximum(b - a, 0.0) * inv
+    if not slopes:
+        return first.astype(jnp.int32), weights
+    # The overlap b − a moves with hi where hi ends inside the pixel, against lo where lo
+    # starts inside it (one-sided at pixel boundaries: each end belongs to one pixel).
+    s_lo = jnp.where((pix_lo <= lo) & (lo < pix_hi), 1.0, 0.0).astype(center.dtype)
+    s_hi = jnp.where((pix_lo < hi) & (hi <= pix_hi), 1.0, 0.0).astype(center.dtype)
+    d_center = (s_hi - s_lo) * inv
+    d_width = (0.5 * (s_hi + s_lo) - weights) * inv
+    return first.astype(jnp.int32), weights, d_center, d_width
+
+
+def _corners(p):
+    return p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+
+
+def _rectangle(c00, c01, c10, c11, taps: int):
+    """Centre, clipped width and raw (signed) width along the axis where `c01 − c00` runs."""
+    center = 0.25 * (c00 + c01 + c10 + c11)
+    raw = 0.5 * (c01 - c00 + c11 - c10)
+    return center, jnp.clip(jnp.abs(raw), MIN_WIDTH, taps - 1.0), raw
 
 
 def box_weights(px, pz, taps: int, resolution: int):
@@ -53,16 +98,31 @@ def box_weights(px, pz, taps: int, resolution: int):
     **Returns:** `(i0, az, j0, ax)`: first row and column of each cell's window, `(M, M)`
     int32, and the fractions of its rectangle in each window row and column, `(taps, M, M)`.
     """
-    x00, x01, x10, x11 = px[:-1, :-1], px[:-1, 1:], px[1:, :-1], px[1:, 1:]
-    z00, z01, z10, z11 = pz[:-1, :-1], pz[:-1, 1:], pz[1:, :-1], pz[1:, 1:]
-    cx = 0.25 * (x00 + x01 + x10 + x11)
-    cz = 0.25 * (z00 + z01 + z10 + z11)
-    max_width = taps - 1.0
-    wx = jnp.clip(jnp.abs(0.5 * (x01 - x00 + x11 - x10)), MIN_WIDTH, max_width)
-    wz = jnp.clip(jnp.abs(0.5 * (z10 - z00 + z11 - z01)), MIN_WIDTH, max_width)
-    j0, ax = _axis_weights(cx, wx, taps, resolution)
-    i0, az = _axis_weights(cz, wz, taps, resolution)
+    x00, x01, x10, x11 = _corners(px)
+    z00, z01, z10, z11 = _corners(pz)
+    cx, wx, _ = _rectangle(x00, x01, x10, x11, taps)
+    cz, wz, _ = _rectangle(z00, z10, z01, z11, taps)  # (z runs along rows)
+    j0, ax = _axis(cx, wx, taps, resolution)
+    i0, az = _axis(cz, wz, taps, resolution)
     return i0, az, j0, ax
+
+
+def _box_slopes(px, pz, taps: int, resolution: int):
+    """`box_weights` and, per axis, the weights' slopes in the centre and in the raw width
+    (the latter zero where the width is clipped)."""
+    out = []
+    for c in (_corners(px), (lambda a, b, c, d: (a, c, b, d))(*_corners(pz))):
+        center, width, raw = _rectangle(*c, taps)
+        first, w, d_center, d_width = _axis(center, width, taps, resolution, slopes=True)
+        free = (jnp.abs(raw) > MIN_WIDTH) & (jnp.abs(raw) < taps - 1.0)
+        d_raw = d_width * jnp.where(free, jnp.sign(raw), 0.0)
+        out.append((first, w, d_center, d_raw))
+    (j0, ax, cx_, rx_), (i0, az, cz_, rz_) = out
+    return (i0, az, j0, ax), (cz_, rz_, cx_, rx_)
+
+
+def _flat_index(i0, j0, di, dj, r: int):
+    return (jnp.clip(i0 + di, 0, r - 1) * r + jnp.clip(j0 + dj, 0, r - 1)).ravel()
 
 
 def deposit(i0, az, j0, ax, flux, resolution: int):
@@ -75,16 +135,67 @@ def deposit(i0, az, j0, ax, flux, resolution: int):
 
     def add(image, t):
         di, dj = t // taps, t % taps
-        row = jnp.clip(i0 + di, 0, r - 1)
-        col = jnp.clip(j0 + dj, 0, r - 1)
-        return image.at[(row * r + col).ravel()].add((flux * az[di] * ax[dj]).ravel()), None
+        return image.at[_flat_index(i0, j0, di, dj, r)].add((flux * az[di] * ax[dj]).ravel()), None
 
     image = jnp.zeros((r * r,), flux.dtype)
     image, _ = jax.lax.scan(add, image, jnp.arange(taps * taps))
     return image.reshape(r, r)
 
 
-def box_splat(px, pz, flux, resolution: int, taps: int):
+def _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, resolution: int):
+    """The tangent of `deposit` (of `box_splat`): Σ over window pixels (di, dj) of
+    `d(flux·az[di]·ax[dj])` with `d az = cz·dcz + rz·drz` (`slopes = (cz, rz, cx, rx)`), the
+    same along x, scatter-added at the window pixels.
+
+    Nested scans over rows and columns: residuals enter as scanned inputs and tangents as
+    loop constants, so the transpose accumulates `(M, M)` cotangents in the loop carry
+    (elementwise adds) rather than reducing broadcasts over the tiny window axes.
+    """
+    r = resolution
+    taps = az.shape[0]
+    ks = jnp.arange(taps)
+    cz, rz, cx, rx = slopes
+
+    def row(image, xs):
+        di, az_i, cz_i, rz_i = xs
+        a_flux = az_i * flux
+        term_i = az_i * dflux + flux * (cz_i * dcz + rz_i * drz)  # d(flux·az[di])
+
+        def col(image, ys):
+            dj, ax_j, cx_j, rx_j = ys
+            v = term_i * ax_j + a_flux * (cx_j * dcx + rx_j * drx)
+            return image.at[_flat_index(i0, j0, di, dj, r)].add(v.ravel()), None
+
+        return jax.lax.scan(col, image, (ks, ax, cx, rx))[0], None
+
+    image = jnp.zeros((r * r,), flux.dtype)
+    image, _ = jax.lax.scan(row, image, (ks, az, cz, rz))
+    return image.reshape(r, r)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
+def _box_splat(px, pz, flux, valid, resolution: int, taps: int):
+    weights = _materialized(lambda x, z: box_weights(x, z, taps, resolution), valid, px, pz)
+    return deposit(*weights, flux, resolution)
+
+
+@_box_splat.defjvp
+def _box_splat_jvp(resolution, taps, primals, tangents):
+    px, pz, flux, valid = primals
+    dpx, dpz, dflux, _ = tangents
+    (i0, az, j0, ax), (cz, rz, cx, rx) = _materialized(
+        lambda x, z: _box_slopes(x, z, taps, resolution), valid, px, pz
+    )
+    image = deposit(i0, az, j0, ax, flux, resolution)
+    x00, x01, x10, x11 = _corners(dpx)
+    z00, z01, z10, z11 = _corners(dpz)
+    dcx, drx = 0.25 * (x00 + x01 + x10 + x11), 0.5 * (x01 - x00 + x11 - x10)
+    dcz, drz = 0.25 * (z00 + z01 + z10 + z11), 0.5 * (z10 - z00 + z11 - z01)
+    slopes = (cz, rz, cx, rx)
+    return image, _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, resolution)
+
+
+def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
     """Deposit each cell's flux over the axis-aligned rectangle of its refracted footprint.
 
     **Arguments:**
@@ -93,7 +204,13 @@ def box_splat(px, pz, flux, resolution: int, taps: int):
       `(i, j)`'s centre is at `pz = i, px = j`).
     - `flux`: `(M, M)` flux of each cell, in pixel areas × relative irradiance.
     - `resolution`: R of the `(R, R)` map; `taps`: static window side (pixels per axis).
+    - `valid`: a traced boolean, true for valid input (the weights are computed inside a
+      `lax.cond` on it; keep it unbatched under `vmap`, or the conditional becomes a select
+      that XLA fuses through). Default: `px[0, 0]` is not NaN.
 
-    **Returns:** `(R, R)` relative irradiance (flux per pixel area).
+    **Returns:** `(R, R)` relative irradiance (flux per pixel area), differentiable in `px`,
+    `pz` and `flux` (custom JVP; see the module docstring).
     """
-    return deposit(*box_weights(px, pz, taps, resolution), flux, resolution)
+    if valid is None:
+        valid = px[0, 0] == px[0, 0]
+    return _box_splat(px, pz, flux, jnp.asarray(valid), resolution, taps)
