@@ -85,7 +85,7 @@ def main(args) -> int:
         image = fit.image / fit.image.mean()
         print(f"wrote {out} ({h.shape[0]}² heights, max |h| = {np.abs(h).max():.4g}); "
               f"SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, {fit.iterations} iterations, "
-              f"{1e3 * fit.seconds_per_iteration[-1]:.1f} ms/iteration at {h.shape[0]}²")
+              f"{1e3 * fit.seconds_per_iteration[-1]:.1f} ms/iteration at {h.shape[0]}² (incl. compile)")
     else:
         say(f"fit {args.target}: {args.drops} drops, {args.steps} steps, {args.size}² water, "
             f"{resolution}² map, {args.solver}, {args.starts} starts")

@@ -109,6 +109,7 @@ def fit_heightfield(
     smoothness: float = 1e-4,
     learning_rate=None,
     init=None,
+    seed: int = 0,
     callback: Callable[[dict], None] | None = None,
     verbose: bool = False,
     time_stages: bool = False,
@@ -126,7 +127,9 @@ def fit_heightfield(
     - `optics`: `inverse.Optics`; `height_bound`: `|h| < b`, world units.
     - `smoothness`: weight of `mean(|∇h|²)`; `learning_rate`: Adam's step on `u` (a float, or
       one per stage; default 0.05 on the coarsest grid, down geometrically to 0.005).
-    - `init`: optional `(n, n)` starting heights (world units, `|h| < b`); default flat.
+    - `init`: optional `(n, n)` starting heights (world units, `|h| < b`); default flat water
+      plus `1e-4`-high noise (`seed`): the box-footprint caustics have zero gradient at
+      exactly flat water.
     - `callback(dict)` / `verbose`: progress after each stage.
     - `time_stages`: run each stage twice and time the warm run (for benchmarks).
 
@@ -158,7 +161,7 @@ def fit_heightfield(
     dtype = dtype or jnp.result_type(float)
     b = float(height_bound)
     if init is None:
-        h = np.zeros((sizes[0], sizes[0]))
+        h = 1e-4 * np.random.default_rng(seed).standard_normal((sizes[0], sizes[0]))
     else:
         h = np.asarray(init, np.float64)
         if h.ndim != 2 or h.shape[0] != h.shape[1] or not np.all(np.isfinite(h)):

@@ -167,6 +167,7 @@ def test_fit_heightfield_logo_improves():
     assert fit.height.shape == (32, 32) and np.all(np.abs(fit.height) < 0.3)
     assert np.all(np.isfinite(fit.history)) and fit.history[-1] < 0.5 * fit.history[0]
     assert fit.iterations == 80 and len(fit.seconds_per_iteration) == 2 and fit.ssim > 0.3
+    assert np.abs(fit.height).max() > 1e-3  # it moved off flat water
 
 
 def test_cli_fit_writes_json_and_png(tmp_path):
