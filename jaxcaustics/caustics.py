@@ -238,7 +238,7 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
         # Weights materialised inside `box_splat` (custom JVP: reverse mode is gathers).
         image = box_splat(
             _subdivide(px, samples), _subdivide(pz, samples), flux / samples**2, resolution, taps,
-            valid=(depth > 0) & (px[0, 0] == px[0, 0]),
+            valid=(depth > 0) & (px[0, 0] == px[0, 0]),  # (not constant under an outer jit)
         )
         transmitted = jnp.sum(entry * _cell_mean(trans))
     else:

@@ -18,11 +18,14 @@ intensity is low) are concentrated onto that width, conserving their flux.
 
 `box_splat` is fast in both modes of differentiation (XLA CPU): its `custom_jvp` tangent is
 linear in the tangents of the flux and of each rectangle's centre and width, with
-piecewise-constant coefficients computed once next to the weights (inside the same
-`lax.cond`, so the window indices and the weights come from one computation), and one
-scatter-add per window pixel in nested scans. Reverse mode therefore becomes a gather of
-the cotangent map per window pixel and elementwise products, not the transpose of the
-weights' clipping arithmetic.
+piecewise-constant slopes (±1/width where an end of the rectangle lies in a pixel, zero where
+the width is clipped), and one scatter-add per window pixel. Reverse mode therefore becomes a
+gather of the cotangent map per window pixel and elementwise products. For windows up to
+`UNROLL_TAPS` a side only `(M, M)` per-axis data (window start, rectangle ends, width) is
+materialised in a `lax.cond`, together with the flux, and each window pixel's weight and
+slopes are recomputed from it by exact arithmetic (bitwise the same in every copy XLA makes),
+in unrolled code: no loop, so no stacked loop residuals. Wider windows use `lax.scan`s
+(compiles once for any window) over weights and slopes materialised in the conditional.
 """
 
 from __future__ import annotations
@@ -173,26 +176,113 @@ def _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, re
     return image.reshape(r, r)
 
 
+UNROLL_TAPS = 6
+"""Windows up to this side are splatted by unrolled code (no loop-carried residuals)."""
+
+_DN = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
+)
+
+
+def _scatter(image, index, values):
+    return jax.lax.scatter_add(
+        image, index.reshape(-1, 1), values.reshape(-1), _DN,
+        indices_are_sorted=False, unique_indices=False,
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def _axes(px, pz, taps: int):
+    """Per axis (z, then x): window start (int32), rectangle ends, width and the slope of the
+    clipped width in the raw one, each `(M, M)`: all a window pixel's weight derives from."""
+    out = []
+    for c in ((lambda a, b, c, d: (a, c, b, d))(*_corners(pz)), _corners(px)):
+        center, width, raw = _rectangle(*c, taps)
+        lo, hi = center - 0.5 * width, center + 0.5 * width
+        free = (jnp.abs(raw) > MIN_WIDTH) & (jnp.abs(raw) < taps - 1.0)
+        out.append((jnp.floor(lo + 0.5).astype(jnp.int32), lo, hi, width, jnp.where(free, jnp.sign(raw), 0.0)))
+    return tuple(out)
+
+
+def _pixel(axis, k: int, resolution: int, slopes: bool = False):
+    """Weight of window pixel `k` along one axis (as `_axis`), and with `slopes` its slopes
+    in the centre and in the raw width. Exact arithmetic on materialised inputs: every copy
+    XLA makes of this computation gives the same bits."""
+    first, lo, hi, width, g = axis
+    left = first.astype(lo.dtype) + (k - 0.5)
+    pix_lo = jnp.maximum(left, -0.5)
+    pix_hi = jnp.minimum(left + 1.0, resolution - 0.5)
+    w = jnp.maximum(jnp.clip(hi, pix_lo, pix_hi) - jnp.clip(lo, pix_lo, pix_hi), 0.0) / width
+    if not slopes:
+        return w
+    s_lo = jnp.where((pix_lo <= lo) & (lo < pix_hi), 1.0, 0.0).astype(lo.dtype)
+    s_hi = jnp.where((pix_lo < hi) & (hi <= pix_hi), 1.0, 0.0).astype(lo.dtype)
+    return w, (s_hi - s_lo) / width, (0.5 * (s_hi + s_lo) - w) * g / width
+
+
+def _index(az, ax, di: int, dj: int, r: int):
+    return jnp.clip(az[0] + di, 0, r - 1) * r + jnp.clip(ax[0] + dj, 0, r - 1)
+
+
+def _unrolled(az, ax, flux, resolution: int, taps: int):
+    r = resolution
+    rows = [_pixel(az, k, r) for k in range(taps)]
+    cols = [_pixel(ax, k, r) for k in range(taps)]
+    image = jnp.zeros((r * r,), flux.dtype)
+    for di in range(taps):
+        fz = flux * rows[di]
+        for dj in range(taps):
+            image = _scatter(image, _index(az, ax, di, dj, r), fz * cols[dj])
+    return image.reshape(r, r)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
 def _box_splat(px, pz, flux, valid, resolution: int, taps: int):
+    if taps <= UNROLL_TAPS:
+        az, ax, flux = _materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+        return _unrolled(az, ax, flux, resolution, taps)
     weights = _materialized(lambda x, z: box_weights(x, z, taps, resolution), valid, px, pz)
     return deposit(*weights, flux, resolution)
+
+
+def _rect_tangents(dpx, dpz):
+    """Tangents of the rectangles' centres and raw widths, `(dcz, drz, dcx, drx)`."""
+    x00, x01, x10, x11 = _corners(dpx)
+    z00, z01, z10, z11 = _corners(dpz)
+    dcx, drx = 0.25 * (x00 + x01 + x10 + x11), 0.5 * (x01 - x00 + x11 - x10)
+    dcz, drz = 0.25 * (z00 + z01 + z10 + z11), 0.5 * (z10 - z00 + z11 - z01)
+    return dcz, drz, dcx, drx
 
 
 @_box_splat.defjvp
 def _box_splat_jvp(resolution, taps, primals, tangents):
     px, pz, flux, valid = primals
     dpx, dpz, dflux, _ = tangents
-    (i0, az, j0, ax), (cz, rz, cx, rx) = _materialized(
-        lambda x, z: _box_slopes(x, z, taps, resolution), valid, px, pz
-    )
-    image = deposit(i0, az, j0, ax, flux, resolution)
-    x00, x01, x10, x11 = _corners(dpx)
-    z00, z01, z10, z11 = _corners(dpz)
-    dcx, drx = 0.25 * (x00 + x01 + x10 + x11), 0.5 * (x01 - x00 + x11 - x10)
-    dcz, drz = 0.25 * (z00 + z01 + z10 + z11), 0.5 * (z10 - z00 + z11 - z01)
-    slopes = (cz, rz, cx, rx)
-    return image, _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, resolution)
+    r = resolution
+    dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
+    if taps > UNROLL_TAPS:
+        (i0, az, j0, ax), (cz, rz, cx, rx) = _materialized(
+            lambda x, z: _box_slopes(x, z, taps, r), valid, px, pz
+        )
+        image = deposit(i0, az, j0, ax, flux, r)
+        slopes = (cz, rz, cx, rx)
+        return image, _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, r)
+    # (The flux passes through the conditional too: materialised, not recomputed per tap.)
+    az, ax, flux = _materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+    image = _unrolled(az, ax, flux, r, taps)
+    rows, cols = [], []
+    for k in range(taps):
+        w, sc, sw = _pixel(az, k, r, slopes=True)
+        rows.append((w, sc * dcz + sw * drz))
+        w, sc, sw = _pixel(ax, k, r, slopes=True)
+        cols.append((w, sc * dcx + sw * drx))
+    dimage = jnp.zeros((r * r,), flux.dtype)
+    for di, (wz, dwz) in enumerate(rows):
+        fz = flux * wz
+        dfz = dflux * wz + flux * dwz  # d(flux · az[di])
+        for dj, (wx, dwx) in enumerate(cols):
+            dimage = _scatter(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
+    return image, dimage.reshape(r, r)
 
 
 def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
