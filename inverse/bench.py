@@ -44,7 +44,7 @@ def main(args) -> int:
     import jax
 
     import inverse as inv
-    from inverse.cli import write_json
+    from jaxcaustics.files import write_json
 
     quick = bool(getattr(args, "quick", False))
     out = os.fspath(getattr(args, "out", "bench"))

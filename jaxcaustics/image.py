@@ -7,10 +7,11 @@ it, so a failure never leaves a partial file.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_path
 
 try:
     import OpenImageIO as oiio
@@ -90,9 +91,7 @@ def write_image(path, array, *, bits: int = 8) -> None:
         pixels = np.round(np.clip(data, 0.0, 1.0) * scale).astype(dtype)
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, type_name)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None or not out.open(tmp, spec):
             raise OSError(f"cannot open {str(path)!r} for writing: {oiio.geterror()}")
@@ -100,9 +99,3 @@ def write_image(path, array, *, bits: int = 8) -> None:
         out.close()
         if not ok:
             raise OSError(f"cannot write {str(path)!r}: {oiio.geterror()}")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

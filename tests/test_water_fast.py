@@ -1,7 +1,6 @@
 """The fused (temporally blocked, two-level) water kernel agrees with single `step`s, and
 differentiates."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

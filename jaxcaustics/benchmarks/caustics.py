@@ -1,7 +1,7 @@
 """`jaxcaustics bench caustics`: run time against error of `floor_caustics`.
 
 For water `N` and map `R` (and each method option: the splat `method` where the library has
-several, `samples` at its default and twice it), the table gives the median time per call
+several, `samples` at its default, and twice it at N = 256), the table gives the median time per call
 after jit (float32, 2 CPU cores here), compile times apart, the reverse-mode gradient (with
 respect to the heights, of `sum(map²)`) as a multiple of the forward call, and the caustic
 error `‖a − b‖ / ‖b − 1‖` (plain relative L2 `‖a − b‖ / ‖b‖` beside it) against the exact
@@ -25,14 +25,13 @@ configuration (colour by method and samples), the Pareto front joined by a line,
 from __future__ import annotations
 
 import inspect
-import json
-import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from jaxcaustics.files import atomic_path, write_json
 
 SIZES_N, SIZES_R = (64, 128, 256, 512), (128, 256, 512, 1024)
 QUICK_N, QUICK_R = (32, 64), (64, 128)
@@ -55,18 +54,6 @@ def _compile(fn, arg):
     t0 = time.perf_counter()
     fn(arg).block_until_ready()
     return time.perf_counter() - t0
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _methods():
@@ -126,10 +113,8 @@ def _reference(surfaces_, r, photons, cache: Path, quiet=False):
                 continue
             t0 = time.perf_counter()
             m = np.asarray(reference.floor_caustics(s, resolution=r, photons_per_pixel=photons, seed=seed))
-            fd, tmp = tempfile.mkstemp(dir=cache, suffix=".npy")
-            os.close(fd)
-            np.save(tmp, m)
-            os.replace(tmp, path)
+            with atomic_path(path) as tmp:
+                np.save(tmp, m)
             if not quiet:
                 print(f"  reference {name} R={r} P={photons} seed={seed}: {time.perf_counter() - t0:.1f} s", flush=True)
             maps.append(m)
@@ -272,7 +257,7 @@ def main(args) -> int:
         for n in ns:
             for r in rs:
                 s0 = _default_samples(n, r, method)
-                options = ((s0, True),) if quick else ((s0, True), (2 * s0, False))
+                options = ((s0, True),) if quick or n != 256 else ((s0, True), (2 * s0, False))
                 for s, is_default in options:
                     kw = dict(resolution=r, samples=s)
                     if method is not None:
@@ -347,7 +332,7 @@ def main(args) -> int:
                 for i in front],
         wall_s=time.perf_counter() - started,
     )
-    _atomic_write(out / "caustics.json", json.dumps(result, indent=1))
+    write_json(out / "caustics.json", result, indent=1)
     _plot(rows, out / "caustics.png")
     print(f"\nwrote {out / 'caustics.json'} and {out / 'caustics.png'} ({result['wall_s']:.0f} s)")
     return 0

@@ -14,10 +14,11 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
+
+from jaxcaustics.files import write_json
 
 SIZES, QUICK_SIZES = (128, 256, 512, 1024), (64, 128)
 CELL_UPDATES_PER_CALL = 20_000_000  # steps per call ≈ this / N² (at least MIN_STEPS)
@@ -169,18 +170,6 @@ def bench_memory():
     return result
 
 
-def _write_json(path, data):
-    folder = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".water.", suffix=".json.tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def main(args) -> int:
     """Run the benchmark, print a table, write `<args.out>/water.json`."""
     import jax
@@ -214,6 +203,6 @@ def main(args) -> int:
                   f"{'ok' if m['within_target'] else 'OVER'}; {m['grad_s']:.1f} s")
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "water.json")
-    _write_json(path, result)
+    write_json(path, result)
     print(f"wrote {path}")
     return 0
