@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_choice, check_finite, check_positive, check_square_field
+from ._checks import check_choice, check_positive, check_square_field
 from .metrics import box_downsample as box_downsample
 from .metrics import caustic_error as caustic_error
 from .metrics import relative_error as relative_error
