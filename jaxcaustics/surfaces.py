@@ -403,16 +403,15 @@ SUITE_CONTRASTS = {
     "bump_weak": (1.41, 0.76, 0.06),
     "bump": (2.27, 0.45, 0.15),
     "bump_fold": (180.0, -0.07, 0.61),  # past the fold: a caustic ring and a focus at the centre
-    "sines": (1.44, 0.74, 0.10),
-    "sines_fold": (59.0, -0.08, 0.64),  # past the fold; some light leaves the square (flux 0.953)
+    "sines": (1.45, 0.74, 0.08),
+    "sines_fold": (34.0, -0.08, 0.54),  # past the fold; a little light leaves the square (0.992)
     "droplet": (1.75, 0.35, 0.08),
     "droplet_fold": (11.0, -0.45, 0.20),  # past the fold
 }
 """Contrast of each `default_suite` entry (measured with `reference.floor_caustics`)."""
 
 
-_SINE_K = [[9.0, 2.0], [-3.0, 8.0], [6.0, -7.0]]
-_SINE_PHASE = [0.3, 1.1, 2.0]
+_POOL_MODES = [[6, 1], [2, 5], [4, 4]]
 
 
 def default_suite(n: int = 256, dtype=None) -> dict:
@@ -430,8 +429,9 @@ def default_suite(n: int = 256, dtype=None) -> dict:
         "bump_weak": GaussianBump((0.1, -0.05), 0.02, 0.2),
         "bump": GaussianBump((0.1, -0.05), 0.05, 0.2),
         "bump_fold": GaussianBump((0.1, -0.05), 0.2, 0.2),
-        "sines": SumOfSines([0.006, 0.0045, 0.003], _SINE_K, _SINE_PHASE),
-        "sines_fold": SumOfSines([0.04, 0.03, 0.02], _SINE_K, _SINE_PHASE),
+        # Standing waves of the pool: zero slope at its walls, like every reflecting state.
+        "sines": PoolModes([0.006, 0.0045, 0.003], _POOL_MODES),
+        "sines_fold": PoolModes([0.04, 0.03, 0.02], _POOL_MODES),
         "droplet": droplet_ring(n, strength=0.03, dtype=dtype),
         "droplet_fold": droplet_ring(n, strength=0.08, dtype=dtype),
     }
