@@ -229,8 +229,10 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     Fluxes are world areas of flat-water-equivalent irradiance.
     """
     light = unit(jnp.asarray(light_dir, height.dtype))
+    # True for valid input, and never a constant XLA could fold (not even under an outer jit).
+    valid = (depth > 0) & (height[0, 0] == height[0, 0])
     fields = lambda h, d, i, l: _corner_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
-    px, pz, trans, landing, entry = _materialized(fields, depth > 0, height, depth, ior, light)
+    px, pz, trans, landing, entry = _materialized(fields, valid, height, depth, ior, light)
     pixel_area = grid.spacing(resolution) ** 2
     if method == "box":
         flux = jnp.repeat(jnp.repeat(entry * _cell_mean(landing), samples, 0), samples, 1)
@@ -238,7 +240,7 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
         # Weights materialised inside `box_splat` (custom JVP: reverse mode is gathers).
         image = box_splat(
             _subdivide(px, samples), _subdivide(pz, samples), flux / samples**2, resolution, taps,
-            valid=(depth > 0) & (px[0, 0] == px[0, 0]),  # (not constant under an outer jit)
+            valid=valid,
         )
         transmitted = jnp.sum(entry * _cell_mean(trans))
     else:
