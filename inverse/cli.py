@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
-from jaxcaustics.files import write_json
+from jaxcaustics.files import check_output_dir, write_json
 
 
 def _check_json_path(path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".json":
         raise ValueError(f"--out must be a .json file for a drop fit, got {str(path)!r}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"output directory {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ValueError(f"output directory {str(parent)!r} is not writable")
-    return path
+    return check_output_dir(path)
 
 
 def main(args) -> int:

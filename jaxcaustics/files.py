@@ -28,6 +28,19 @@ def atomic_path(path):
         raise
 
 
+def check_output_dir(path) -> Path:
+    """Raise `ValueError` unless the directory that would hold `path` exists and is writable."""
+    path = Path(os.fspath(path))
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"output directory {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"output directory {str(parent)!r} is not writable")
+    if path.is_dir():
+        raise ValueError(f"output path {str(path)!r} is a directory")
+    return path
+
+
 def write_json(path, data, *, indent: int = 2) -> None:
     """Write `data` as JSON to `path` atomically."""
     with atomic_path(path) as tmp, open(tmp, "w") as f:

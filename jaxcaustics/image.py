@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_path
+from .files import atomic_path, check_output_dir
 
 try:
     import OpenImageIO as oiio
@@ -54,14 +54,7 @@ def check_writable(path) -> Path:
         raise ValueError(f"output path {str(path)!r} needs an extension (.png, .exr, ...)")
     if oiio.ImageOutput.create(str(path)) is None:
         raise ValueError(f"unsupported image format {ext!r} for {str(path)!r}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"output directory {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ValueError(f"output directory {str(parent)!r} is not writable")
-    if path.is_dir():
-        raise ValueError(f"output path {str(path)!r} is a directory")
-    return path
+    return check_output_dir(path)
 
 
 def write_image(path, array, *, bits: int = 8) -> None:

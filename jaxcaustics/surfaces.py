@@ -19,6 +19,7 @@ from one paper-profile drop. `default_suite(n)` is the accuracy suite; `paraxial
 
 from __future__ import annotations
 
+import abc
 import math
 
 import equinox as eqx
@@ -39,14 +40,17 @@ def _f(x, dtype=None):
 class Surface(eqx.Module):
     """Base class: a water surface `y = h(x, z)` over (and beyond) the pool square."""
 
-    def height(self, x, z):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def height(self, x, z):
+        """Heights `h(x, z)`, world units, vectorised over arrays of a common shape."""
 
-    def gradient(self, x, z):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def gradient(self, x, z):
+        """Slopes `(∂h/∂x, ∂h/∂z)`, same shapes as `x, z`."""
 
-    def bound(self):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def bound(self):
+        """A scalar upper bound of `|h|` everywhere (brackets ray intersections)."""
 
     def sample(self, n: int, dtype=None) -> jnp.ndarray:
         """`(n, n)` heights at the cell centres (row `i` along z, column `j` along x)."""

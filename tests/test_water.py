@@ -329,7 +329,7 @@ def test_stability_boundary_periodic_checkerboard_grows_linearly():
     np.testing.assert_allclose(b, b[0], rtol=1e-9)  # exactly linear in n
     assert abs(b[0]) > 0.01
     amp = np.abs(frames).max(axis=(1, 2))
-    assert 1.8 < amp[3] / amp[1] < 2.2  # amplitude ∝ time: 4000 vs 2000 steps
+    assert 2.2 > amp[3] / amp[1] > 1.8  # amplitude ∝ time: 4000 vs 2000 steps
     assert 2.5 < amp[2] / amp[0] < 3.5  # 3000 vs 1000
 
 
