@@ -39,8 +39,8 @@ from .optics import (
     DEFAULT_IOR,
     check_ior,
     check_light_dir,
+    flat_transmittance,
     fresnel_transmittance,
-    refract,
     unit,
 )
 
@@ -111,8 +111,7 @@ def _refract_corners(height, depth, ior, light, fresnel: bool):
     entry_x = x - h / ly * lx
     entry_z = z - h / ly * lz
     if fresnel:
-        _, cos_i0, cos_t0 = refract(light, jnp.array([0.0, 1.0, 0.0], dtype), ior)
-        trans = fresnel_transmittance(cos_i, cos_t, ior) / fresnel_transmittance(cos_i0, cos_t0, ior)
+        trans = fresnel_transmittance(cos_i, cos_t, ior) / flat_transmittance(light, ior)
     else:
         trans = jnp.ones_like(h)
     # Facets turned away from the sun (cos_i ≤ 0, self-shadowed) transmit nothing.
@@ -126,20 +125,6 @@ def _cell_area(x, z):
     z00, z01, z10, z11 = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
     # Half the cross product of the diagonals; positive for the rest grid.
     return 0.5 * ((x11 - x00) * (z10 - z01) - (x10 - x01) * (z11 - z00))
-
-
-def _subsample(corner_values, samples: int):
-    """Bilinear interpolation of `(N+1, N+1)` corner values at `samples²` sub-cell centres.
-
-    **Returns:** `(samples, samples, N, N)`: sub-cell `(z, x)` of cell `(a, b)`.
-    """
-    u = (jnp.arange(samples, dtype=corner_values.dtype) + 0.5) / samples
-    wz, wx = u[:, None, None, None], u[None, :, None, None]
-    c00, c01 = corner_values[:-1, :-1], corner_values[:-1, 1:]
-    c10, c11 = corner_values[1:, :-1], corner_values[1:, 1:]
-    top = c00 + (c01 - c00) * wx
-    bottom = c10 + (c11 - c10) * wx
-    return top + (bottom - top) * wz
 
 
 def _subdivide(corner_values, samples: int):
@@ -156,47 +141,6 @@ def _subdivide(corner_values, samples: int):
 
 def _cell_mean(c):
     return 0.25 * (c[:-1, :-1] + c[:-1, 1:] + c[1:, :-1] + c[1:, 1:])
-
-
-def point_weights(px, pz, weight, resolution: int):
-    """Bilinear (tent) splat taps of points in pixel units (any equal shapes).
-
-    **Returns:** `(base, taps)`: the flat index `i·R + j` of each point's upper-left pixel
-    (int32) and its four tap weights `(4, …)` for `base, base + 1, base + R, base + R + 1`.
-    Points outside the map square `[-0.5, R - 0.5]²` get zero weights; weights past the edge
-    pixels are folded back onto them, so a point inside the square keeps all its flux.
-    """
-    r = resolution
-    inside = (px >= -0.5) & (px <= r - 0.5) & (pz >= -0.5) & (pz <= r - 0.5)
-    w = jnp.where(inside, weight, 0.0)
-    px = jnp.clip(px, 0, r - 1)
-    pz = jnp.clip(pz, 0, r - 1)
-    j0 = jnp.minimum(jnp.floor(px), r - 2)
-    i0 = jnp.minimum(jnp.floor(pz), r - 2)
-    fx, fz = px - j0, pz - i0
-    base = i0.astype(jnp.int32) * r + j0.astype(jnp.int32)
-    w_top, w_bottom = w * (1 - fz), w * fz
-    return base, jnp.stack([w_top * (1 - fx), w_top * fx, w_bottom * (1 - fx), w_bottom * fx])
-
-
-def deposit_points(base, taps, resolution: int):
-    """Add the taps of `point_weights` into an `(R, R)` map."""
-    r = resolution
-    flux = jnp.zeros((r * r,), taps.dtype)
-    for offset, tap in zip((0, 1, r, r + 1), taps):
-        flux = flux.at[(base + offset).ravel()].add(tap.ravel())
-    return flux.reshape(r, r)
-
-
-def splat(px, pz, weight, resolution: int):
-    """Bilinear (tent) splat of point fluxes into an `(R, R)` map.
-
-    **Arguments:** `px, pz`, positions in pixel units (pixel `(i, j)`'s centre is at
-    `pz = i, px = j`; any equal shapes); `weight`, their flux in pixel areas; `resolution` R.
-
-    **Returns:** `(R, R)` flux per pixel (see `point_weights` for the edges).
-    """
-    return deposit_points(*point_weights(px, pz, weight, resolution), resolution)
 
 
 def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
@@ -244,8 +188,8 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
         )
         transmitted = jnp.sum(entry * _cell_mean(trans))
     else:
-        # = splat(_subsample(px), _subsample(pz), entry/S² · _subsample(landing)), fast
-        # (`_splat.splat_cells`: points materialised per sub-cell pattern, custom JVP).
+        # Tent-splatted sub-cell points (`_splat.splat_cells`: materialised per sub-cell
+        # pattern in a scan, custom JVP).
         image = splat_cells(px, pz, landing, entry / samples**2, samples, resolution)
         # The sub-cell centres are symmetric: their bilinear weights sum to S²/4 per corner.
         transmitted = jnp.sum(entry * _cell_mean(trans))
