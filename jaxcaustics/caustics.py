@@ -34,15 +34,10 @@ import numpy as np
 from . import grid
 from ._splat import splat_cells
 from .footprint import box_splat
-from ._checks import check_choice, check_positive, check_square_field
-from .optics import (
-    DEFAULT_IOR,
-    check_ior,
-    check_light_dir,
-    flat_transmittance,
-    fresnel_transmittance,
-    unit,
-)
+from ._checks import check_choice, check_square_field
+from .optics import DEFAULT_IOR, check_depth, check_ior, check_light_dir, transmit, unit
+from .scene.intersect import horizontal_plane
+from .surface import check_lit_surface, corner_slopes, normal_components
 
 DEFAULT_LIGHT = (0.0, -1.0, 0.0)
 METHODS = ("box", "points")
@@ -63,59 +58,25 @@ def default_samples(n: int, resolution: int, method: str = "points") -> int:
     return exact if exact <= 4 * need else need
 
 
-def water_corners(height: jnp.ndarray):
-    """Corner heights and slopes of the water mesh.
+def _refract_corners(height, depth, ior, light, fresnel: bool):
+    """Floor hits, entry points and transmitted flux density of every mesh corner.
 
-    **Arguments:** `height`, `(N, N)` samples at cell centres (world units).
-
-    **Returns:** `(h, gx, gz)`, each `(N+1, N+1)`: corner `(a, b)` sits at
-    `x = -1 + b·2/N`, `z = -1 + a·2/N`; `h` is the mean of the four surrounding samples and
-    `(gx, gz)` the compact second-order slopes there. The reflecting extension (edge samples
-    mirrored) makes the slopes normal to the pool's edge vanish on it.
+    The pipeline's stages, each a shared primitive: corner slopes and normals
+    (`surface`), refraction and Fresnel weight (`optics.transmit`), the floor hit
+    (`scene.intersect.horizontal_plane`).
     """
     n = height.shape[-1]
-    dx = grid.spacing(n)
-    p = jnp.pad(height, 1, mode="edge")
-    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]  # (z, x): 00, 01, 10, 11
-    h = 0.25 * (a + b + c + d)
-    gx = (b + d - a - c) / (2 * dx)
-    gz = (c + d - a - b) / (2 * dx)
-    return h, gx, gz
-
-
-def _refract_corners(height, depth, ior, light, fresnel: bool):
-    """Floor hits, entry points and transmitted flux density of every mesh corner."""
-    n = height.shape[-1]
-    dtype = height.dtype
-    h, gx, gz = water_corners(height)
-    coords = -1.0 + jnp.arange(n + 1, dtype=dtype) * grid.spacing(n)
+    coords = -1.0 + jnp.arange(n + 1, dtype=height.dtype) * grid.spacing(n)
     z, x = coords[:, None], coords[None, :]
-    # `optics.refract` written out per component: (…, 3) vectors and their dot products
-    # become reductions that XLA CPU runs slowly, forward and (worse) backward.
-    lx, ly, lz = light[0], light[1], light[2]
-    inv = 1.0 / jnp.sqrt(1 + gx * gx + gz * gz)
-    nx, ny, nz = -gx * inv, inv, -gz * inv  # unit normal (-gx, 1, -gz)/|…|
-    eta = 1.0 / ior
-    cos_i = -(lx * nx + ly * ny + lz * nz)
-    sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
-    cos_t = jnp.sqrt(1.0 - sin_t2)
-    k = eta * cos_i - cos_t
-    tx, ty, tz = eta * lx + k * nx, eta * ly + k * ny, eta * lz + k * nz
-    # Rays leaving the surface level or upward never reach the floor: they are lost.
-    down = ty < 0
-    s = (-depth - h) / jnp.where(down, ty, -1.0)
-    hits = down & (s > 0)
-    floor_x = x + s * tx
-    floor_z = z + s * tz
+    h, gx, gz = corner_slopes(height)
+    l = (light[0], light[1], light[2])
+    t, trans = transmit(l, normal_components(gx, gz), ior, fresnel=fresnel, light_dir=light)
+    s, hits = horizontal_plane((x, h, z), t, -depth)
+    floor_x = x + s * t[0]
+    floor_z = z + s * t[2]
     # Where the ray through the corner crossed y = 0 (the beam's entry plane).
-    entry_x = x - h / ly * lx
-    entry_z = z - h / ly * lz
-    if fresnel:
-        trans = fresnel_transmittance(cos_i, cos_t, ior) / flat_transmittance(light, ior)
-    else:
-        trans = jnp.ones_like(h)
-    # Facets turned away from the sun (cos_i ≤ 0, self-shadowed) transmit nothing.
-    trans = jnp.where(cos_i > 0, jnp.maximum(trans, 0.0), 0.0)
+    entry_x = x - h / l[1] * l[0]
+    entry_z = z - h / l[1] * l[2]
     return (floor_x, floor_z), (entry_x, entry_z), trans, hits
 
 
@@ -209,16 +170,17 @@ _floor_caustics_jit = jax.jit(
 )
 
 
-def _prepare(height, depth, ior, light_dir, resolution, samples, method):
+def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel):
     """Check arguments before any work; return arrays in a common float dtype and statics."""
     if np.ndim(height) != 2:
         raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
     check_square_field("height", height)
-    check_positive("depth", depth)
-    if np.ndim(depth) != 0:
-        raise ValueError(f"depth must be a scalar, got shape {np.shape(depth)}")
+    check_depth(depth)
     check_ior(ior)
     check_light_dir(light_dir)
+    check_lit_surface(height, depth, light_dir)
+    if not isinstance(fresnel, (bool, np.bool_)):
+        raise TypeError(f"fresnel must be a bool, got {fresnel!r}")
     n = np.shape(height)[0]
     resolution = n if resolution is None else resolution
     if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
@@ -272,7 +234,7 @@ def floor_caustics(
     (flat water → exactly 1.0, 0 where no light arrives), or `(R, R, 3)` for a 3-vector `ior`.
     Differentiable in `height`, `depth`, `ior` and `light_dir`; vmap-able over heights.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples, method)
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel)
     return _floor_caustics_jit(
         *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
     )[0]
@@ -296,7 +258,7 @@ def floor_flux(
     vertical light without Fresnel), and what lands on the floor square. `entering − landed`
     left the floor square or never reached the floor. Per channel for a 3-vector `ior`.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples, method)
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel)
     _, entering, landed = _floor_caustics_jit(
         *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
     )

@@ -18,11 +18,25 @@ MIN_LIGHT_ELEVATION = 1e-3
 """Smallest accepted `-l_y` of the unit light direction: grazing light is refused."""
 
 
+def _vector(name: str, x):
+    """`x` as an array (tuples of traced scalars are fine), or `TypeError` naming `name`."""
+    try:
+        x = jnp.asarray(x)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be numeric, got {x!r}") from e
+    if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
+        raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
+    return x
+
+
 def check_light_dir(light_dir) -> None:
-    """Raise `ValueError` unless a concrete `light_dir` is a finite 3-vector pointing down."""
-    if np.shape(light_dir) != (3,):
-        raise ValueError(f"light_dir must be a 3-vector (x, y, z), got shape {np.shape(light_dir)}")
-    c = concrete(light_dir)
+    """Raise unless `light_dir` is a 3-vector; if concrete, finite and pointing down.
+
+    `ValueError` for the shape and values, `TypeError` for non-numeric input."""
+    v = _vector("light_dir", light_dir)
+    if v.shape != (3,):
+        raise ValueError(f"light_dir must be a 3-vector (x, y, z), got shape {v.shape}")
+    c = concrete(v)
     if c is None:
         return
     if not np.all(np.isfinite(c)):
@@ -36,12 +50,26 @@ def check_light_dir(light_dir) -> None:
 
 
 def check_ior(ior) -> None:
-    """Raise unless a concrete `ior` is a positive finite scalar or 3-vector (r, g, b)."""
-    if np.ndim(ior) > 1 or (np.ndim(ior) == 1 and np.shape(ior) != (3,)):
-        raise ValueError(f"ior must be a scalar or a 3-vector (r, g, b), got shape {np.shape(ior)}")
-    c = concrete(ior)
-    if c is not None and (not np.all(np.isfinite(c)) or np.any(c <= 0)):
-        raise ValueError(f"ior must be finite and > 0, got {c}")
+    """Raise unless `ior` is a scalar or 3-vector (r, g, b); if concrete, finite and ≥ 1.
+
+    An index below 1 (water less dense than air) would reflect light totally at the surface
+    from above: nothing in this package models that, so it is refused."""
+    v = _vector("ior", ior)
+    if v.ndim > 1 or (v.ndim == 1 and v.shape != (3,)):
+        raise ValueError(f"ior must be a scalar or a 3-vector (r, g, b), got shape {v.shape}")
+    c = concrete(v)
+    if c is not None and (not np.all(np.isfinite(c)) or np.any(c < 1)):
+        raise ValueError(f"ior must be finite and >= 1 (air is 1, water 1.333), got {c}")
+
+
+def check_depth(depth) -> None:
+    """Raise unless `depth` is a scalar; if concrete, finite and > 0 (`TypeError` if not numeric)."""
+    v = _vector("depth", depth)
+    if v.ndim != 0:
+        raise ValueError(f"depth must be a scalar, got shape {v.shape}")
+    c = concrete(v)
+    if c is not None and not (np.isfinite(c) and c > 0):
+        raise ValueError(f"depth must be finite and > 0, got {c}")
 
 
 def unit(v: jnp.ndarray) -> jnp.ndarray:
@@ -49,21 +77,45 @@ def unit(v: jnp.ndarray) -> jnp.ndarray:
     return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
 
 
+def refract_components(d, n, ior):
+    """Snell refraction from air (index 1) into water (index `ior`), one component per array.
+
+    The one implementation of Snell's law in the package (`refract` stacks it; the caustic
+    maps and the reference tracer call it directly: on XLA CPU, `(…, 3)` dot products are
+    reductions that run slowly forward and backward, separate components fuse).
+
+    **Arguments:**
+
+    - `d`: `(dx, dy, dz)`, unit directions of travel, arrays broadcastable against each other.
+    - `n`: `(nx, ny, nz)`, unit normals pointing against `d` (up, out of the water).
+    - `ior`: index of refraction ≥ 1 (scalar or broadcastable). There is no total internal
+      reflection going from air into water.
+
+    **Returns:** `((tx, ty, tz), cos_i, cos_t)`: the unit refracted direction and the cosines of
+    the incidence and refraction angles. `cos_i ≤ 0` means the facet faces away from `d`.
+    """
+    (dx, dy, dz), (nx, ny, nz) = d, n
+    eta = 1.0 / ior
+    cos_i = -(dx * nx + dy * ny + dz * nz)
+    sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
+    cos_t = jnp.sqrt(1.0 - sin_t2)
+    k = eta * cos_i - cos_t
+    return (eta * dx + k * nx, eta * dy + k * ny, eta * dz + k * nz), cos_i, cos_t
+
+
 def refract(d: jnp.ndarray, n: jnp.ndarray, ior) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Snell refraction of unit directions `d` (…, 3) entering water through unit normals `n`.
 
-    `n` points against `d` (up, out of the water). Air (index 1) to water (index `ior`), so
-    there is no total internal reflection.
+    `n` points against `d` (up, out of the water); `refract_components` on stacked vectors.
 
     **Returns:** `(t, cos_i, cos_t)`: unit refracted directions (…, 3), and the cosines of the
     incidence and refraction angles (…,).
     """
-    eta = 1.0 / ior
-    cos_i = -jnp.sum(d * n, axis=-1)
-    sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
-    cos_t = jnp.sqrt(1.0 - sin_t2)
-    t = eta * d + (eta * cos_i - cos_t)[..., None] * n
-    return t, cos_i, cos_t
+    d, n = jnp.broadcast_arrays(jnp.asarray(d), jnp.asarray(n))
+    t, cos_i, cos_t = refract_components(
+        (d[..., 0], d[..., 1], d[..., 2]), (n[..., 0], n[..., 1], n[..., 2]), ior
+    )
+    return jnp.stack(t, axis=-1), cos_i, cos_t
 
 
 def fresnel_transmittance(cos_i, cos_t, ior) -> jnp.ndarray:
@@ -80,5 +132,26 @@ def fresnel_transmittance(cos_i, cos_t, ior) -> jnp.ndarray:
 def flat_transmittance(light_dir, ior) -> jnp.ndarray:
     """Fresnel transmittance of the sun through flat water (the normalisation of floor maps)."""
     l = unit(jnp.asarray(light_dir))
-    _, cos_i, cos_t = refract(l, jnp.array([0.0, 1.0, 0.0], l.dtype), ior)
+    _, cos_i, cos_t = refract_components((l[0], l[1], l[2]), (0.0, 1.0, 0.0), ior)
     return fresnel_transmittance(cos_i, cos_t, ior)
+
+
+def transmit(d, n, ior, *, fresnel: bool = True, light_dir=None):
+    """Refract sun rays into the water and weigh them: the surface stage of every caustic map.
+
+    **Arguments:** `d`, `n`, `ior` as for `refract_components`; `fresnel` (static): weigh by
+    the Fresnel transmittance, else by 1; `light_dir`: with `fresnel`, the `(3,)` sun direction
+    whose flat-water transmittance normalises the weight (`None`: the bare transmittance).
+
+    **Returns:** `(t, weight)`: the refracted direction `(tx, ty, tz)` and the transmitted
+    power (relative to flat water's when `light_dir` is given: flat water then weighs exactly
+    1), `0` where the facet faces away from the sun (`cos_i ≤ 0`: in its own shadow).
+    """
+    t, cos_i, cos_t = refract_components(d, n, ior)
+    if not fresnel:
+        weight = jnp.ones_like(cos_i)
+    elif light_dir is None:
+        weight = fresnel_transmittance(cos_i, cos_t, ior)
+    else:
+        weight = fresnel_transmittance(cos_i, cos_t, ior) / flat_transmittance(light_dir, ior)
+    return t, jnp.where(cos_i > 0, jnp.maximum(weight, 0.0), 0.0)

@@ -52,11 +52,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_choice, check_positive, check_square_field
+from ._checks import check_choice, check_square_field, concrete
 from .metrics import box_downsample as box_downsample
 from .metrics import caustic_error as caustic_error
 from .metrics import relative_error as relative_error
-from .optics import check_ior, check_light_dir, fresnel_transmittance, refract
+from .optics import check_depth, check_ior, check_light_dir, transmit
+from .scene.intersect import horizontal_plane
+from .surface import check_lit_surface, normal_components
 from .surfaces import INTERPOLANTS, Interpolated, Surface, height_and_gradient
 
 BATCH = 1 << 18
@@ -134,29 +136,25 @@ def _intersect(surface, x0, z0, l, march: int, newton: int):
     return jax.lax.cond((ax == 0) & (az == 0), vertical, tilted, None), ax, az
 
 
-def _trace(surface, x0, z0, l, iors, depth, fresnel: bool, march: int, newton: int):
-    """Floor points and weights of photons entering at `(x0, z0)` (…,) for each index in
-    `iors` (C,): `xf, zf, w`, each `(C, …)`; `w = 0` for rays that do not reach the floor."""
+def _refract_to_floor(surface, x0, z0, l, ior, depth, fresnel: bool, march: int, newton: int,
+                      relative: bool = True):
+    """One scalar `ior`: the surface hit of the photons entering at `(x0, z0)`, their refraction
+    and Fresnel weight relative to flat water (`optics.transmit`), and their floor hit
+    (`scene.intersect.horizontal_plane`): `(x_floor, z_floor, weight)`, `weight = 0` for rays
+    that do not reach the floor or enter through a facet facing away from the sun."""
     (y, gx, gz), ax, az = _intersect(surface, x0, z0, l, march, newton)
     px, pz = x0 + y * ax, z0 + y * az
-    norm = jnp.sqrt(1.0 + gx * gx + gz * gz)
-    nrm = jnp.stack([-gx, jnp.ones_like(gx), -gz], -1) / norm[..., None]
-    up = jnp.array([0.0, 1.0, 0.0], l.dtype)
-    xs, zs, ws = [], [], []
-    for c in range(iors.shape[0]):
-        ior = iors[c]
-        t, cos_i, cos_t = refract(jnp.broadcast_to(l, nrm.shape), nrm, ior)
-        down = t[..., 1] < 0
-        s = (-depth - y) / jnp.where(down, t[..., 1], -1.0)
-        xs.append(px + s * t[..., 0])
-        zs.append(pz + s * t[..., 2])
-        if fresnel:
-            _, ci0, ct0 = refract(l, up, ior)
-            w = fresnel_transmittance(cos_i, cos_t, ior) / fresnel_transmittance(ci0, ct0, ior)
-        else:
-            w = jnp.ones_like(x0)
-        ws.append(jnp.where(down & (cos_i > 0), w, 0.0))
-    return jnp.stack(xs), jnp.stack(zs), jnp.stack(ws)
+    t, w = transmit((l[0], l[1], l[2]), normal_components(gx, gz), ior, fresnel=fresnel,
+                    light_dir=l if relative else None)
+    s, hit = horizontal_plane((px, y, pz), t, -depth)
+    return px + s * t[0], pz + s * t[2], jnp.where(hit, w, 0.0)
+
+
+def _trace(surface, x0, z0, l, iors, depth, fresnel: bool, march: int, newton: int):
+    """`_refract_to_floor` for each index in `iors` (C,): `xf, zf, w`, each `(C, …)`."""
+    out = [_refract_to_floor(surface, x0, z0, l, iors[c], depth, fresnel, march, newton)
+           for c in range(iors.shape[0])]
+    return tuple(jnp.stack(o) for o in zip(*out))
 
 
 def _as_surface(height, interpolant):
@@ -165,33 +163,52 @@ def _as_surface(height, interpolant):
     return Interpolated(height, interpolant)
 
 
+def _check_optics(light_dir, ior, depth, fresnel, scalar_ior=False) -> None:
+    check_light_dir(light_dir)
+    check_ior(ior)
+    if scalar_ior and np.ndim(ior) != 0:
+        raise ValueError(f"ior must be a scalar here, got shape {np.shape(ior)}")
+    check_depth(depth)
+    if not isinstance(fresnel, (bool, np.bool_)):
+        raise TypeError(f"fresnel must be a bool, got {fresnel!r}")
+
+
+def _entry_args(x0, z0, dtype):
+    try:
+        x0, z0 = jnp.asarray(x0, dtype), jnp.asarray(z0, dtype)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"x0 and z0 must be numeric arrays, got {x0!r}, {z0!r}") from e
+    try:
+        return jnp.broadcast_arrays(x0, z0)
+    except ValueError as e:
+        raise ValueError(f"x0 and z0 must broadcast together, got shapes {x0.shape} and {z0.shape}") from e
+
+
 def floor_point(surface, x0, z0, *, depth=1.0, ior=1.333, light_dir=(0.0, -1.0, 0.0), fresnel=True):
     """Exact floor hit of the ray whose line crosses `y = 0` at `(x0, z0)`, for one scalar `ior`.
 
     **Returns:** `(x_floor, z_floor, T)`, each shaped like `x0`: the floor point and the Fresnel
     transmittance `T` through the surface (not normalised; 1 with `fresnel=False`; 0 for a
-    ray that does not go down). Differentiable (`jax.jacfwd` gives the refraction map's Jacobian).
+    ray that does not reach the floor). Differentiable (`jax.jacfwd` gives the refraction
+    map's Jacobian).
     """
+    _check_optics(light_dir, ior, depth, fresnel, scalar_ior=True)
     surface = _as_surface(surface, "bicubic")
     dtype = surface.dtype
-    x0, z0 = jnp.broadcast_arrays(jnp.asarray(x0, dtype), jnp.asarray(z0, dtype))
+    x0, z0 = _entry_args(x0, z0, dtype)
     l = _unit_light(light_dir, dtype)
-    (y, gx, gz), ax, az = _intersect(surface, x0, z0, l, MARCH_STEPS, NEWTON_STEPS)
-    px, pz = x0 + y * ax, z0 + y * az
-    nrm = jnp.stack([-gx, jnp.ones_like(gx), -gz], -1) / jnp.sqrt(1.0 + gx * gx + gz * gz)[..., None]
-    t, cos_i, cos_t = refract(jnp.broadcast_to(l, nrm.shape), nrm, jnp.asarray(ior, dtype))
-    s = (-jnp.asarray(depth, dtype) - y) / t[..., 1]
-    tr = fresnel_transmittance(cos_i, cos_t, ior) if fresnel else jnp.ones_like(x0)
-    return px + s * t[..., 0], pz + s * t[..., 2], jnp.where(t[..., 1] < 0, tr, 0.0)
+    return _refract_to_floor(surface, x0, z0, l, jnp.asarray(ior, dtype), jnp.asarray(depth, dtype),
+                             bool(fresnel), MARCH_STEPS, NEWTON_STEPS, relative=False)
 
 
 def trace(surface, x0, z0, *, depth=1.0, ior=1.333, light_dir=(0.0, -1.0, 0.0), fresnel=True):
     """The tracer's per-photon step, exposed for tests: `(x_floor, z_floor, weight)` for entry
     points `(x0, z0)`; `weight = T/T_flat` (1 without `fresnel`, 0 if lost before the floor).
     With a 3-vector `ior` the outputs gain a leading channel axis of 3."""
+    _check_optics(light_dir, ior, depth, fresnel)
     surface = _as_surface(surface, "bicubic")
     dtype = surface.dtype
-    x0, z0 = jnp.broadcast_arrays(jnp.asarray(x0, dtype), jnp.asarray(z0, dtype))
+    x0, z0 = _entry_args(x0, z0, dtype)
     iors = jnp.atleast_1d(jnp.asarray(ior, dtype))
     out = _trace(surface, x0, z0, _unit_light(light_dir, dtype), iors, jnp.asarray(depth, dtype),
                  bool(fresnel), MARCH_STEPS, NEWTON_STEPS)
@@ -315,24 +332,23 @@ def floor_caustics(
     interpolant in float64 (1.35 s float32), 0.5 s for an analytic `GaussianBump`; compile
     2–5 s. A tilted sun costs ~35 surface evaluations per photon instead of one: ~9–11 s.
     """
-    check_light_dir(light_dir)
-    check_ior(ior)
-    check_positive("depth", depth)
-    if np.ndim(depth) != 0:
-        raise ValueError(f"depth must be a scalar, got shape {np.shape(depth)}")
+    _check_optics(light_dir, ior, depth, fresnel)
     check_choice("interpolant", interpolant, INTERPOLANTS)
     if isinstance(height, Surface):
         if resolution is None:
             raise ValueError("resolution must be given when height is a Surface")
+        bound = concrete(height.bound())
+        if bound is not None and concrete(depth) is not None and bound >= depth:
+            raise ValueError(f"the surface reaches {float(bound):.4g} below rest, at or below the "
+                             f"floor y = -depth = {-float(depth):.4g}: depth must exceed its trough")
     else:
         check_square_field("height", height)
+        check_lit_surface(height, depth, None)  # troughs above the floor, no overflow
         if resolution is None:
             resolution = np.shape(height)[0]
     if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
     side = _side(photons_per_pixel)
-    if not isinstance(fresnel, (bool, np.bool_)):
-        raise ValueError(f"fresnel must be a bool, got {fresnel!r}")
 
     surface = _as_surface(height, interpolant)
     dtype = surface.dtype

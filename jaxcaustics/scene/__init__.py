@@ -1,0 +1,3 @@
+"""Underwater scenes: their primitives and exact ray intersection."""
+
+from .intersect import horizontal_plane as horizontal_plane
