@@ -104,7 +104,8 @@ def check_lit_surface(height, depth, light_dir) -> None:
 
     `height`: `(N, N)`; `depth`: scalar; `light_dir`: `(3,)`. `ValueError` naming the bound.
     """
-    h, d, l = concrete(height), concrete(depth), concrete(light_dir)
+    h, d = concrete(height), concrete(depth)
+    l = None if light_dir is None else concrete(light_dir)
     if h is None:
         return
     h = h.astype(np.result_type(h.dtype, np.float32))

@@ -209,6 +209,12 @@ def test_stress_random_surfaces_stay_finite_and_conserve_flux(seed, slope, light
     raw = rng.normal(size=(n, n))
     gx, gz = jc.height_gradient(jnp.asarray(raw))
     h = raw * slope / max(float(jnp.max(jnp.hypot(gx, gz))), 1e-12)
+    # Inside the physical domain (outside it `floor_caustics` refuses, see test_optics.py):
+    # the floor below the deepest trough, the sun above the steepest slope that faces it.
+    depth = depth + max(0.0, -float(np.min(h)))
+    _, cgx, cgz = jc.surface.corner_slopes(jnp.asarray(h))
+    towards_sun = max(0.0, float(jnp.max(-(light[0] * cgx + light[2] * cgz))))
+    light[1] = min(light[1], -1.01 * towards_sun - 1e-3)
     image = jc.floor_caustics(h, depth=depth, light_dir=light, samples=samples)
     entering, landed = jc.floor_flux(h, depth=depth, light_dir=light, samples=samples)
     assert np.all(np.isfinite(np.asarray(image))) and float(jnp.min(image)) >= 0
