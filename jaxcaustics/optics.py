@@ -78,18 +78,20 @@ def unit(v: jnp.ndarray) -> jnp.ndarray:
 
 
 def refract_components(d, n, ior):
-    """Snell refraction from air (index 1) into water (index `ior`), one component per array.
+    """Snell refraction through an interface, one component per array.
 
     The one implementation of Snell's law in the package (`refract` stacks it; the caustic
-    maps and the reference tracer call it directly: on XLA CPU, `(…, 3)` dot products are
-    reductions that run slowly forward and backward, separate components fuse).
+    maps, the reference tracer and the renderer call it directly: on XLA CPU, `(…, 3)` dot
+    products are reductions that run slowly forward and backward, separate components fuse).
 
     **Arguments:**
 
     - `d`: `(dx, dy, dz)`, unit directions of travel, arrays broadcastable against each other.
-    - `n`: `(nx, ny, nz)`, unit normals pointing against `d` (up, out of the water).
-    - `ior`: index of refraction ≥ 1 (scalar or broadcastable). There is no total internal
-      reflection going from air into water.
+    - `n`: `(nx, ny, nz)`, unit normals pointing against `d` (towards where `d` comes from).
+    - `ior`: the relative index `n_behind / n_in_front` (scalar or broadcastable): from air
+      into water `ior ≥ 1` (1.333), with no total internal reflection; from water into air
+      `1/1.333`, and beyond the critical angle `cos_t = 0`: total internal reflection, where
+      `fresnel_transmittance` is exactly 0 and `t` is meaningless.
 
     **Returns:** `((tx, ty, tz), cos_i, cos_t)`: the unit refracted direction and the cosines of
     the incidence and refraction angles. `cos_i ≤ 0` means the facet faces away from `d`.
@@ -98,7 +100,9 @@ def refract_components(d, n, ior):
     eta = 1.0 / ior
     cos_i = -(dx * nx + dy * ny + dz * nz)
     sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
-    cos_t = jnp.sqrt(1.0 - sin_t2)
+    # Clamped (total internal reflection) with a gradient that stays finite there.
+    inside = sin_t2 < 1.0
+    cos_t = jnp.where(inside, jnp.sqrt(jnp.where(inside, 1.0 - sin_t2, 1.0)), 0.0)
     k = eta * cos_i - cos_t
     return (eta * dx + k * nx, eta * dy + k * ny, eta * dz + k * nz), cos_i, cos_t
 
