@@ -29,9 +29,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-_DN = lax.ScatterDimensionNumbers(
-    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
-)
+from ._kernels import cell_corners, scatter_add
 
 
 def _fractions(samples: int, dtype):
@@ -46,14 +44,9 @@ def _lerp(c, uz, ux):
     return top + (bottom - top) * uz
 
 
-def _corner_views(c):
-    """Each cell's corners 00, 01, 10, 11 of `(N+1, N+1)` corner values, four `(N, N)`."""
-    return c[:-1, :-1], c[:-1, 1:], c[1:, :-1], c[1:, 1:]
-
-
 def _cell_corners(c):
     """`(4, N, N)`: each cell's corners 00, 01, 10, 11 of `(N+1, N+1)` corner values."""
-    return jnp.stack(_corner_views(c))
+    return jnp.stack(cell_corners(c))
 
 
 def _subsample(corners, samples: int):
@@ -96,14 +89,6 @@ def _taps(x, z, resolution: int):
     return base, qx - j0, qz - i0, inside
 
 
-def _scatter(flux, base, values):
-    return lax.scatter_add(
-        flux, base.reshape(-1, 1), values.reshape(-1), _DN,
-        indices_are_sorted=False, unique_indices=False,
-        mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS,
-    )
-
-
 def _tap_weights(w, fx, fz):
     top, bottom = w * (1 - fz), w * fz
     return top * (1 - fx), top * fx, bottom * (1 - fx), bottom * fx
@@ -119,7 +104,7 @@ def _splat_points(x, z, w, resolution: int):
     w = jnp.where(inside, w, 0.0)
     flux = jnp.zeros((r * r,), w.dtype)
     for off, v in zip(_offsets(r), _tap_weights(w, fx, fz)):
-        flux = _scatter(flux, base + off, v)
+        flux = scatter_add(flux, base + off, v)
     return flux.reshape(r, r)
 
 
@@ -154,7 +139,7 @@ def _splat_cells_jvp(samples, resolution, primals, tangents):
     wm = jnp.where(inside, w, 0.0)
     flux = jnp.zeros((r * r,), w.dtype)
     for off, v in zip(_offsets(r), _tap_weights(wm, fx, fz)):
-        flux = _scatter(flux, base + off, v)
+        flux = scatter_add(flux, base + off, v)
     # Tangents of the points: linear in the corner tangents (broadcast, no loop: transposes
     # into reductions over the pattern axes).
     dx = _subsample(_cell_corners(dpx), samples)
@@ -162,7 +147,7 @@ def _splat_cells_jvp(samples, resolution, primals, tangents):
     # w = cw · lerp(wc) = lerp(cw · wc corners): its tangent interpolates cell-corner tangents.
     # (Built corner by corner: a broadcast here would transpose into a slow reduction.)
     dw = _subsample(
-        jnp.stack([cw * d + dcw * c for d, c in zip(_corner_views(dwc), _corner_views(wc))]),
+        jnp.stack([cw * d + dcw * c for d, c in zip(cell_corners(dwc), cell_corners(wc))]),
         samples,
     )
     dw = jnp.where(inside, dw, 0.0)
@@ -179,5 +164,5 @@ def _splat_cells_jvp(samples, resolution, primals, tangents):
     )
     dflux = jnp.zeros((r * r,), w.dtype)
     for off, v in zip(_offsets(r), dtaps):
-        dflux = _scatter(dflux, base + off, v)
+        dflux = scatter_add(dflux, base + off, v)
     return flux.reshape(r, r), dflux.reshape(r, r)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
+from ._kernels import cell_corners, cell_mean, materialized
 from ._splat import splat_cells
 from .footprint import box_splat
 from ._checks import check_choice, check_square_field
@@ -82,8 +83,8 @@ def _refract_corners(height, depth, ior, light, fresnel: bool):
 
 def _cell_area(x, z):
     """Signed area of each mesh cell's quad (corners 00, 01, 11, 10), `(N, N)` (shoelace)."""
-    x00, x01, x10, x11 = x[:-1, :-1], x[:-1, 1:], x[1:, :-1], x[1:, 1:]
-    z00, z01, z10, z11 = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
+    x00, x01, x10, x11 = cell_corners(x)
+    z00, z01, z10, z11 = cell_corners(z)
     # Half the cross product of the diagonals; positive for the rest grid.
     return 0.5 * ((x11 - x00) * (z10 - z01) - (x10 - x01) * (z11 - z00))
 
@@ -100,10 +101,6 @@ def _subdivide(corner_values, samples: int):
     return rows[:, i] * (1 - f)[None, :] + rows[:, i + 1] * f[None, :]
 
 
-def _cell_mean(c):
-    return 0.25 * (c[:-1, :-1] + c[:-1, 1:] + c[1:, :-1] + c[1:, 1:])
-
-
 def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
     """Per corner: floor hits in pixel units, transmittance, landing weight; per cell: entry area."""
     (fx, fz), (ex, ez), trans, hits = _refract_corners(height, depth, ior, light, fresnel)
@@ -115,19 +112,6 @@ def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
     return px, pz, trans, jnp.where(hits, trans, 0.0), entry
 
 
-def _materialized(fn, predicate, *args):
-    """`fn(*args)`, computed once into buffers that later kernels read.
-
-    XLA duplicates cheap elementwise producers into every consumer (and drops
-    `optimization_barrier` on CPU); recomputed copies may round differently, and a pixel
-    index floored in one copy then disagrees with the weights computed in another. A
-    conditional is a boundary XLA does not fuse across; `predicate` is true for valid input.
-    """
-    shapes = jax.eval_shape(fn, *args)
-    zeros = lambda *_: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-    return jax.lax.cond(predicate, fn, zeros, *args)
-
-
 def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool, method: str):
     """Traced core for one scalar `ior`: `(map (R, R), transmitted flux, landed flux)`.
 
@@ -137,23 +121,23 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     # True for valid input, and never a constant XLA could fold (not even under an outer jit).
     valid = (depth > 0) & (height[0, 0] == height[0, 0])
     fields = lambda h, d, i, l: _corner_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
-    px, pz, trans, landing, entry = _materialized(fields, valid, height, depth, ior, light)
+    px, pz, trans, landing, entry = materialized(fields, valid, height, depth, ior, light)
     pixel_area = grid.spacing(resolution) ** 2
     if method == "box":
-        flux = jnp.repeat(jnp.repeat(entry * _cell_mean(landing), samples, 0), samples, 1)
+        flux = jnp.repeat(jnp.repeat(entry * cell_mean(landing), samples, 0), samples, 1)
         taps = -(-resolution // (height.shape[-1] * samples)) + 2
         # Weights materialised inside `box_splat` (custom JVP: reverse mode is gathers).
         image = box_splat(
             _subdivide(px, samples), _subdivide(pz, samples), flux / samples**2, resolution, taps,
             valid=valid,
         )
-        transmitted = jnp.sum(entry * _cell_mean(trans))
+        transmitted = jnp.sum(entry * cell_mean(trans))
     else:
         # Tent-splatted sub-cell points (`_splat.splat_cells`: materialised per sub-cell
         # pattern in a scan, custom JVP).
         image = splat_cells(px, pz, landing, entry / samples**2, samples, resolution)
         # The sub-cell centres are symmetric: their bilinear weights sum to S²/4 per corner.
-        transmitted = jnp.sum(entry * _cell_mean(trans))
+        transmitted = jnp.sum(entry * cell_mean(trans))
     return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
 
 

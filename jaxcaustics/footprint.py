@@ -35,20 +35,10 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from ._kernels import cell_corners, materialized, scatter_add
+
 MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
-
-
-def _materialized(fn, predicate, *args):
-    """`fn(*args)` computed once into buffers (a conditional XLA does not fuse across; see
-    `caustics._materialized`); where `predicate` is false, zeros (NaN for floats)."""
-    shapes = jax.eval_shape(fn, *args)
-
-    def fallback(*_):
-        fill = lambda s: jnp.full(s.shape, jnp.nan if jnp.issubdtype(s.dtype, jnp.floating) else 0, s.dtype)  # noqa: E731
-        return jax.tree.map(fill, shapes)
-
-    return jax.lax.cond(predicate, fn, fallback, *args)
 
 
 def _axis(center, width, taps: int, resolution: int, slopes: bool = False):
@@ -81,10 +71,6 @@ def _axis(center, width, taps: int, resolution: int, slopes: bool = False):
     return first.astype(jnp.int32), weights, d_center, d_width
 
 
-def _corners(p):
-    return p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
-
-
 def _rectangle(c00, c01, c10, c11, taps: int):
     """Centre, clipped width and raw (signed) width along the axis where `c01 − c00` runs."""
     center = 0.25 * (c00 + c01 + c10 + c11)
@@ -101,8 +87,8 @@ def box_weights(px, pz, taps: int, resolution: int):
     **Returns:** `(i0, az, j0, ax)`: first row and column of each cell's window, `(M, M)`
     int32, and the fractions of its rectangle in each window row and column, `(taps, M, M)`.
     """
-    x00, x01, x10, x11 = _corners(px)
-    z00, z01, z10, z11 = _corners(pz)
+    x00, x01, x10, x11 = cell_corners(px)
+    z00, z01, z10, z11 = cell_corners(pz)
     cx, wx, _ = _rectangle(x00, x01, x10, x11, taps)
     cz, wz, _ = _rectangle(z00, z10, z01, z11, taps)  # (z runs along rows)
     j0, ax = _axis(cx, wx, taps, resolution)
@@ -114,7 +100,7 @@ def _box_slopes(px, pz, taps: int, resolution: int):
     """`box_weights` and, per axis, the weights' slopes in the centre and in the raw width
     (the latter zero where the width is clipped)."""
     out = []
-    for c in (_corners(px), (lambda a, b, c, d: (a, c, b, d))(*_corners(pz))):
+    for c in (cell_corners(px), (lambda a, b, c, d: (a, c, b, d))(*cell_corners(pz))):
         center, width, raw = _rectangle(*c, taps)
         first, w, d_center, d_width = _axis(center, width, taps, resolution, slopes=True)
         free = (jnp.abs(raw) > MIN_WIDTH) & (jnp.abs(raw) < taps - 1.0)
@@ -179,24 +165,12 @@ def _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, re
 UNROLL_TAPS = 6
 """Windows up to this side are splatted by unrolled code (no loop-carried residuals)."""
 
-_DN = jax.lax.ScatterDimensionNumbers(
-    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
-)
-
-
-def _scatter(image, index, values):
-    return jax.lax.scatter_add(
-        image, index.reshape(-1, 1), values.reshape(-1), _DN,
-        indices_are_sorted=False, unique_indices=False,
-        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
-    )
-
 
 def _axes(px, pz, taps: int):
     """Per axis (z, then x): window start (int32), rectangle ends, width and the slope of the
     clipped width in the raw one, each `(M, M)`: all a window pixel's weight derives from."""
     out = []
-    for c in ((lambda a, b, c, d: (a, c, b, d))(*_corners(pz)), _corners(px)):
+    for c in ((lambda a, b, c, d: (a, c, b, d))(*cell_corners(pz)), cell_corners(px)):
         center, width, raw = _rectangle(*c, taps)
         lo, hi = center - 0.5 * width, center + 0.5 * width
         free = (jnp.abs(raw) > MIN_WIDTH) & (jnp.abs(raw) < taps - 1.0)
@@ -232,23 +206,23 @@ def _unrolled(az, ax, flux, resolution: int, taps: int):
     for di in range(taps):
         fz = flux * rows[di]
         for dj in range(taps):
-            image = _scatter(image, _index(az, ax, di, dj, r), fz * cols[dj])
+            image = scatter_add(image, _index(az, ax, di, dj, r), fz * cols[dj])
     return image.reshape(r, r)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
 def _box_splat(px, pz, flux, valid, resolution: int, taps: int):
     if taps <= UNROLL_TAPS:
-        az, ax, flux = _materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+        az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
         return _unrolled(az, ax, flux, resolution, taps)
-    weights = _materialized(lambda x, z: box_weights(x, z, taps, resolution), valid, px, pz)
+    weights = materialized(lambda x, z: box_weights(x, z, taps, resolution), valid, px, pz)
     return deposit(*weights, flux, resolution)
 
 
 def _rect_tangents(dpx, dpz):
     """Tangents of the rectangles' centres and raw widths, `(dcz, drz, dcx, drx)`."""
-    x00, x01, x10, x11 = _corners(dpx)
-    z00, z01, z10, z11 = _corners(dpz)
+    x00, x01, x10, x11 = cell_corners(dpx)
+    z00, z01, z10, z11 = cell_corners(dpz)
     dcx, drx = 0.25 * (x00 + x01 + x10 + x11), 0.5 * (x01 - x00 + x11 - x10)
     dcz, drz = 0.25 * (z00 + z01 + z10 + z11), 0.5 * (z10 - z00 + z11 - z01)
     return dcz, drz, dcx, drx
@@ -261,14 +235,14 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     r = resolution
     dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
     if taps > UNROLL_TAPS:
-        (i0, az, j0, ax), (cz, rz, cx, rx) = _materialized(
+        (i0, az, j0, ax), (cz, rz, cx, rx) = materialized(
             lambda x, z: _box_slopes(x, z, taps, r), valid, px, pz
         )
         image = deposit(i0, az, j0, ax, flux, r)
         slopes = (cz, rz, cx, rx)
         return image, _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, r)
     # (The flux passes through the conditional too: materialised, not recomputed per tap.)
-    az, ax, flux = _materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+    az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
     image = _unrolled(az, ax, flux, r, taps)
     rows, cols = [], []
     for k in range(taps):
@@ -281,7 +255,7 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
         fz = flux * wz
         dfz = dflux * wz + flux * dwz  # d(flux · az[di])
         for dj, (wx, dwx) in enumerate(cols):
-            dimage = _scatter(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
+            dimage = scatter_add(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
     return image, dimage.reshape(r, r)
 
 

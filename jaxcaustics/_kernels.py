@@ -1,0 +1,57 @@
+"""Small helpers shared by the caustic kernels (`caustics`, `footprint`, `_splat`).
+
+- `materialized`: compute values once into buffers that later kernels read. XLA CPU
+  duplicates cheap elementwise producers into every consumer fusion (and drops
+  `optimization_barrier`); the copies may round differently (FMA), so a pixel index floored in
+  one copy can disagree with weights computed in another. A conditional is a boundary XLA does
+  not fuse across.
+- `scatter_add`: a flat scatter-add with in-bounds indices (callers guarantee them).
+- `cell_corners` / `cell_mean`: the four corners of every cell of an `(N+1, N+1)` lattice.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+_DN = lax.ScatterDimensionNumbers(
+    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
+)
+
+
+def materialized(fn, predicate, *args):
+    """`fn(*args)`, computed once into buffers (see the module docstring).
+
+    `predicate` is a traced boolean, true for valid input and never a constant XLA could fold;
+    where it is false (invalid input) the result is NaN (zeros for integers).
+    """
+    shapes = jax.eval_shape(fn, *args)
+
+    def fallback(*_):
+        def fill(s):
+            return jnp.full(s.shape, jnp.nan if jnp.issubdtype(s.dtype, jnp.floating) else 0, s.dtype)
+
+        return jax.tree.map(fill, shapes)
+
+    return lax.cond(predicate, fn, fallback, *args)
+
+
+def scatter_add(image, index, values):
+    """`image.ravel().at[index].add(values)` for flat, in-bounds `index` (any shape)."""
+    return lax.scatter_add(
+        image, index.reshape(-1, 1), values.reshape(-1), _DN,
+        indices_are_sorted=False, unique_indices=False,
+        mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def cell_corners(c):
+    """Each cell's corners 00, 01, 10, 11 (z, x) of `(N+1, N+1)` corner values: four `(N, N)`."""
+    return c[:-1, :-1], c[:-1, 1:], c[1:, :-1], c[1:, 1:]
+
+
+def cell_mean(c):
+    """The mean of each cell's four corner values, `(N, N)`."""
+    c00, c01, c10, c11 = cell_corners(c)
+    return 0.25 * (c00 + c01 + c10 + c11)
