@@ -1,4 +1,35 @@
-"""render: the rasteriser and compositor built on jaxcaustics (scenes, cameras, shading).
+"""render: the rasteriser and compositor built on jaxcaustics (cameras, z-buffer rasteriser).
 
-Empty for now; the frame pipeline lands with the general-scene issues.
+Cameras (`look_at`, `orthographic`, `mirror`, `project`, `pixel_ray`, `unproject_to_plane`),
+the rasteriser (`rasterize` → `Fragments` → `interpolate`) and meshes (`grid_mesh`, ...).
+The frame pipeline lands with the passes issue.
 """
+
+from .camera import (
+    Camera as Camera,
+    clip_to_pixels as clip_to_pixels,
+    linear_depth as linear_depth,
+    look_at as look_at,
+    mirror as mirror,
+    orthographic as orthographic,
+    pixel_ray as pixel_ray,
+    project as project,
+    to_camera_space as to_camera_space,
+    unproject_to_plane as unproject_to_plane,
+)
+from .mesh import (
+    box_pool as box_pool,
+    grid_faces as grid_faces,
+    grid_mesh as grid_mesh,
+    grid_vertices as grid_vertices,
+    icosphere as icosphere,
+)
+from .raster import (
+    Fragments as Fragments,
+    clip_near as clip_near,
+    default_budgets as default_budgets,
+    interpolate as interpolate,
+    rasterize as rasterize,
+    rasterize_clip as rasterize_clip,
+    work_needed as work_needed,
+)
