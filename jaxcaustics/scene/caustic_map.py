@@ -1,0 +1,221 @@
+"""Caustic maps of a whole scene: every receiver's light-space irradiance, shadows included.
+
+The floor caustics' area-ratio method (`jaxcaustics.caustics`), generalised. For each corner
+of the water mesh (`surface.corner_slopes`):
+
+1. *Above the water*: the sun line into the corner is cast from high above against the
+   spheres and meshes. If an object blocks it, the corner's light lands there, directly
+   (weight `1/T_flat` with Fresnel: the unrefracted sun relative to what flat water
+   transmits), at the corner's own entry point `(u, v)` (the blocked sun line's chart).
+2. *Under the water*: otherwise the ray is refracted (`optics.transmit`, Fresnel relative to
+   flat water) and its first hit in the scene found, exactly (`method="exact"`,
+   `scene.intersect`) or by marching against the environment map (`method="march"`,
+   `scene.march`); the hit's light-space chart gives the corner's `(u, v)`.
+
+Each water cell carries the flux entering through it (its beam cross-section, the cell
+projected along the sun onto `y = 0`, times the mean corner weight) and deposits it over its
+footprint, the rectangle of its four corners' `(u, v)`, with `footprint.box_splat` into the
+map of **one receiver: the majority of its four corners' receivers** (ties go to the lowest
+receiver index). A cell is never split: flux is conserved exactly, and the shadow edge is
+resolved at the water mesh's resolution. Since every receiver shares the light-space chart,
+flat water with no occluder gives exactly 1 in every lit texel of every receiver, 0 behind
+an occluder, and waves bend the light around it: the shadows move with the waves.
+
+Maps are `(K, R, R)` (K receivers, `Scene.receiver_names()`), each texel the flux reaching
+that receiver in that texel divided by what the flat-water beam delivers per texel.
+A renderer reads a fragment's value at its light-space `(u, v)` (`LightFrame.below`/`above`),
+after the shadow-map depth test against the `EnvironmentMap` (a receiver's back side shares
+the texel of its lit front).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import grid
+from .._checks import check_choice, check_square_field
+from .. import caustics as _floor  # (its helpers; a module import: caustics imports scene.intersect)
+from ..footprint import box_splat
+from ..optics import DEFAULT_IOR, check_ior, check_light_dir, flat_transmittance, transmit
+from ..surface import check_lit_surface, corner_slopes, normal_components
+from .environment import EnvironmentMap, _environment, above_water, sky_distance
+from .intersect import intersect
+from .light import light_frame, ray_chart, to_pixels
+from .march import march
+
+METHODS = ("exact", "march")
+
+
+def _corner_rays(height, frame, ior, fresnel: bool):
+    """Water-mesh corners `(x, h, z)`, their refracted directions and transmitted weights
+    (relative to flat water), and their entry points `(ex, ez)` on `y = 0` along the sun."""
+    n = height.shape[-1]
+    coords = -1.0 + jnp.arange(n + 1, dtype=height.dtype) * grid.spacing(n)
+    z, x = coords[:, None] + 0 * coords[None, :], coords[None, :] + 0 * coords[:, None]
+    h, gx, gz = corner_slopes(height)
+    l = frame.l
+    light = jnp.stack(l)
+    t, trans = transmit(l, normal_components(gx, gz), ior, fresnel=fresnel, light_dir=light)
+    ex = x - h / l[1] * l[0]
+    ez = z - h / l[1] * l[2]
+    return (x, h, z), t, trans, (ex, ez)
+
+
+def _majority(receiver):
+    """Per cell of an `(N+1, N+1)` corner lattice of receiver ids: the most frequent of its four
+    corners' ids (ties: the lowest), `(N, N)`."""
+    c = jnp.stack([receiver[:-1, :-1], receiver[:-1, 1:], receiver[1:, :-1], receiver[1:, 1:]])
+    counts = jnp.sum(c[:, None] == c[None, :], axis=1)  # (4, N, N)
+    big = 1 << 20
+    score = counts * big - c
+    return jnp.take_along_axis(c, jnp.argmax(score, axis=0)[None], axis=0)[0]
+
+
+def _corner_hits(height, scene, light, ior, env, fresnel: bool, method: str, steps, refine):
+    """Per corner: light-space `(u, v)`, receiver id and weight; per cell: entry area (world)."""
+    frame = light_frame(light, ior) if env is None else env.frame
+    corner, t, trans, (ex, ez) = _corner_rays(height, frame, ior, fresnel)
+    if method == "exact":
+        blocked_by, _ = above_water(scene, corner, frame, sky_distance(scene, frame.l[1]))
+        hit = intersect(scene, corner, t)
+        u, v, _ = ray_chart(corner, t, hit.s, frame.t0)
+        receiver, lands = hit.receiver, hit.hit
+    else:
+        blocked_by, u, v, receiver, lands = march(env, scene, corner, t, (ex, ez), steps, refine)
+    direct = (1.0 / flat_transmittance(jnp.stack(frame.l), ior)) if fresnel else 1.0
+    blocked = blocked_by >= 0
+    u = jnp.where(blocked, ex, u)
+    v = jnp.where(blocked, ez, v)
+    receiver = jnp.where(blocked, blocked_by, jnp.where(lands, receiver, -1))
+    weight = jnp.where(blocked, direct, jnp.where(lands, trans, 0.0))
+    entry = jnp.maximum(_floor._cell_area(ex, ez), 0.0)
+    return u, v, receiver, weight, entry
+
+
+def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, method: str, steps: int,
+               refine: int):
+    """Traced core for one scalar `ior`: `(maps (K, R, R), entering flux, landed flux (K,))`,
+    fluxes in world areas of flat-water-equivalent irradiance."""
+    k = scene.n_receivers
+    r = resolution
+    valid = (scene.depth > 0) & (height[0, 0] == height[0, 0])
+
+    def fields(h, s, l, i, e):
+        u, v, receiver, weight, entry = _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+        px, pz = to_pixels(u, v, r)
+        cell = _majority(receiver)
+        return px, pz, cell, entry * _floor._cell_mean(weight) / grid.spacing(r) ** 2, entry
+
+    px, pz, cell, flux, entry = _floor._materialized(fields, valid, height, scene, light, ior, env)
+    taps = -(-r // height.shape[-1]) + 2
+    masks = (cell[None] == jnp.arange(k, dtype=cell.dtype)[:, None, None])
+    maps = jax.vmap(lambda m: box_splat(px, pz, jnp.where(m, flux, 0.0), r, taps, valid=valid))(masks)
+    pixel_area = grid.spacing(r) ** 2
+    return maps, jnp.sum(flux) * pixel_area, jnp.sum(maps, axis=(1, 2)) * pixel_area
+
+
+def _caustic_map(height, scene, light, ior, env, resolution, fresnel, method, steps, refine):
+    if method == "march" and env is None:
+        env = _environment(scene, light, ior, resolution) if ior.ndim == 0 else jax.vmap(
+            lambda i: _environment(scene, light, i, resolution))(ior)
+
+    def core(i, e):
+        return _scene_map(height, scene, light, i, e, resolution, fresnel, method, steps, refine)
+
+    if ior.ndim == 0:
+        return core(ior, env)
+    maps, entering, landed = jax.vmap(core)(ior, env)
+    return jnp.moveaxis(maps, 0, -1), entering, jnp.moveaxis(landed, 0, -1)
+
+
+_caustic_map_jit = jax.jit(_caustic_map, static_argnames=("resolution", "fresnel", "method", "steps", "refine"))
+
+
+def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environment, steps, refine):
+    if np.ndim(height) != 2:
+        raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
+    check_square_field("height", height)
+    light = scene.light_dir if light_dir is None else light_dir
+    check_light_dir(light)
+    check_ior(ior)
+    check_choice("method", method, METHODS)
+    if not isinstance(fresnel, (bool, np.bool_)):
+        raise TypeError(f"fresnel must be a bool, got {fresnel!r}")
+    check_lit_surface(height, scene.floor_clearance() if scene.pool else None, light)
+    n = np.shape(height)[0]
+    resolution = n if resolution is None else resolution
+    if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
+        raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
+    for name, value, low in (("steps", steps, 1), ("refine", refine, 0)):
+        if isinstance(value, bool) or int(value) != value or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if environment is not None:
+        if method != "march":
+            raise ValueError("environment is only used by method='march'")
+        if not isinstance(environment, EnvironmentMap):
+            raise TypeError(f"environment must be an EnvironmentMap, got {type(environment).__name__}")
+        shape = environment.depth.shape
+        if (np.ndim(ior) == 0) != (len(shape) == 2):
+            raise ValueError(f"environment has shape {shape}: it needs a leading channel axis of 3 "
+                             "exactly when ior is a 3-vector (environment_map(scene, R, ior=ior))")
+    height = jnp.asarray(height)
+    if not jnp.issubdtype(height.dtype, jnp.floating):
+        height = height.astype(jnp.result_type(float))
+    dtype = height.dtype
+    return height, jnp.asarray(light, dtype), jnp.asarray(ior, dtype), int(resolution)
+
+
+def caustic_map(height, scene, *, light_dir=None, ior=DEFAULT_IOR, resolution: int | None = None,
+                method: str = "exact", fresnel: bool = True, environment: EnvironmentMap | None = None,
+                steps: int = 8, refine: int = 4):
+    """Light-space caustic maps of every receiver of `scene` (see the module docstring).
+
+    **Arguments:**
+
+    - `height`: `(N, N)` water heights at cell centres (world units, row along z).
+    - `scene`: a `Scene` (its geometry is differentiable).
+    - `light_dir`: `(3,)` sun direction, pointing down; default `scene.light_dir`.
+    - `ior`: water's index of refraction, or `(3,)` for one map per colour channel.
+    - `resolution`: static R of each `(R, R)` light map over `u, v ∈ [−1, 1]`; default N.
+    - `method`: static, `"exact"` (exact ray–scene intersection) or `"march"` (march against
+      the `environment` map: `steps` coarse steps, then `refine` safeguarded secant steps;
+      `steps=50, refine=0` is the paper's fixed-step march).
+    - `fresnel`: static, include Fresnel transmittance (relative to flat water).
+    - `environment`: an `environment_map(scene, R_env, ior=ior)` to reuse across frames
+      (`method="march"`; any resolution, finer resolves receiver edges better; computed per
+      call at `R` if omitted).
+
+    **Returns:** `(K, R, R)` relative irradiance per receiver and light-space texel (flat water
+    with no occluder → exactly 1 where lit, 0 in shadow), or `(K, R, R, 3)` for a 3-vector
+    `ior`. Differentiable in `height`, `light_dir`, `ior` and the scene's geometry (except
+    through the piecewise-constant receiver assignment of each cell: a silhouette moving
+    across cells has no gradient).
+    """
+    h, light, i, r = _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environment,
+                              steps, refine)
+    return _caustic_map_jit(h, scene, light, i, environment, resolution=r, fresnel=bool(fresnel),
+                            method=method, steps=int(steps), refine=int(refine))[0]
+
+
+def caustic_flux(height, scene, **kwargs):
+    """The flux budget of `caustic_map` (same arguments): `(entering, landed)`, world areas of
+    flat-water-equivalent flux: what enters through the water (or lands directly on objects
+    above it), and what lands on each receiver's map, `(K,)` (`(3,)`/`(K, 3)` per channel).
+    `entering − sum(landed)` left the light-space square [−1, 1]² or hit nothing."""
+    light_dir = kwargs.pop("light_dir", None)
+    ior = kwargs.pop("ior", DEFAULT_IOR)
+    resolution = kwargs.pop("resolution", None)
+    method = kwargs.pop("method", "exact")
+    fresnel = kwargs.pop("fresnel", True)
+    environment = kwargs.pop("environment", None)
+    steps, refine = kwargs.pop("steps", 8), kwargs.pop("refine", 4)
+    if kwargs:
+        raise TypeError(f"unexpected arguments {sorted(kwargs)}")
+    h, light, i, r = _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environment,
+                              steps, refine)
+    _, entering, landed = _caustic_map_jit(h, scene, light, i, environment, resolution=r,
+                                           fresnel=bool(fresnel), method=method, steps=int(steps),
+                                           refine=int(refine))
+    return entering, landed
