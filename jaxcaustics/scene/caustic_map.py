@@ -36,7 +36,8 @@ import numpy as np
 
 from .. import grid
 from .._checks import check_choice, check_square_field
-from .. import caustics as _floor  # (its helpers; a module import: caustics imports scene.intersect)
+from .. import caustics as _floor  # _cell_area (a module import: caustics imports scene.intersect)
+from .._kernels import cell_mean, materialized
 from ..footprint import box_splat
 from ..optics import DEFAULT_IOR, check_ior, check_light_dir, flat_transmittance, transmit
 from ..surface import check_lit_surface, corner_slopes, normal_components
@@ -106,9 +107,9 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
         u, v, receiver, weight, entry = _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
         px, pz = to_pixels(u, v, r)
         cell = _majority(receiver)
-        return px, pz, cell, entry * _floor._cell_mean(weight) / grid.spacing(r) ** 2, entry
+        return px, pz, cell, entry * cell_mean(weight) / grid.spacing(r) ** 2, entry
 
-    px, pz, cell, flux, entry = _floor._materialized(fields, valid, height, scene, light, ior, env)
+    px, pz, cell, flux, entry = materialized(fields, valid, height, scene, light, ior, env)
     taps = -(-r // height.shape[-1]) + 2
     masks = (cell[None] == jnp.arange(k, dtype=cell.dtype)[:, None, None])
     maps = jax.vmap(lambda m: box_splat(px, pz, jnp.where(m, flux, 0.0), r, taps, valid=valid))(masks)
