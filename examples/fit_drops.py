@@ -15,8 +15,8 @@ import numpy as np
 
 import inverse as inv
 import jaxcaustics as jc
-from inverse.cli import write_json
-from inverse.plot import summary_image
+from inverse.plot import write_summary
+from jaxcaustics.files import write_json
 
 
 def main(out="out"):
@@ -35,7 +35,7 @@ def main(out="out"):
         print("  " + "  ".join(f"{v:+.4f}" for v in row) + "   (" +
               " ".join(f"{v:+.3f}" for v in true[j]) + ")")
     write_json(out / "fit.json", fit.to_json())
-    jc.write_image(out / "fit.png", summary_image(fit.image, fit.target, fit.history, fit.stage_ends))
+    write_summary(out / "fit.png", fit.image, fit.target, fit.history, fit.stage_ends)
     print(f"wrote {out / 'target.png'}, {out / 'fit.json'}, {out / 'fit.png'}")
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 import inverse as inv
 import jaxcaustics as jc
-from inverse.plot import summary_image
+from inverse.plot import write_summary
 
 
 def main(out="out"):
@@ -29,7 +29,7 @@ def main(out="out"):
           f"PSNR {fit.psnr:.1f} dB, max |h| = {np.abs(fit.height).max():.3f}")
     jc.write_image(out / "heights.exr", fit.height.astype(np.float32))
     jc.write_image(out / "caustic.png", image / target.max())
-    jc.write_image(out / "fit.png", summary_image(image, target, fit.history, fit.stage_ends))
+    write_summary(out / "fit.png", image, target, fit.history, fit.stage_ends)
     print(f"wrote {out / 'logo.png'}, {out / 'heights.exr'}, {out / 'caustic.png'}, {out / 'fit.png'}")
 
 

@@ -1,4 +1,7 @@
-"""`jaxcaustics fit`: fit droplets (JSON) or a freeform heightfield (image) to a target."""
+"""`jaxcaustics fit`: fit droplets (JSON) or a freeform heightfield (image) to a target.
+
+Registered in the `jaxcaustics.commands` entry-point group (`add_parser`); `main` runs it.
+"""
 
 from __future__ import annotations
 
@@ -6,60 +9,76 @@ import sys
 from pathlib import Path
 
 from jaxcaustics.files import check_output_dir, write_json
+from jaxcaustics.options import check_distinct, integer, option
+
+MAX_SIZE = 46340  # N² cells stay below 2**31 (int32 indices)
 
 
 def _check_json_path(path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".json":
-        raise ValueError(f"--out must be a .json file for a drop fit, got {str(path)!r}")
+        raise ValueError(f"must be a .json file for a drop fit, got {str(path)!r}")
     return check_output_dir(path)
+
+
+def add_parser(sub) -> None:
+    """Register `jaxcaustics fit` on the subparsers `sub`."""
+    f = sub.add_parser("fit", help="fit droplets or a heightfield to a target caustic image")
+    f.add_argument("target", help="target image (PNG, EXR, ...)")
+    f.add_argument("--drops", type=integer(1), default=1, help="number of droplets to fit")
+    f.add_argument("--steps", type=integer(0), default=60, help="water steps before the caustics")
+    f.add_argument("--size", type=integer(4, MAX_SIZE), default=128, help="water grid N")
+    f.add_argument("--resolution", type=integer(4, MAX_SIZE), default=None, help="caustic map R (default N)")
+    f.add_argument("--solver", default="levenberg-marquardt",
+                   choices=("levenberg-marquardt", "gauss-newton", "bfgs"))
+    f.add_argument("--starts", type=integer(1), default=4, help="random starts, batched with vmap")
+    f.add_argument("--freeform", action="store_true", help="fit the heightfield itself")
+    f.add_argument("--iterations", type=integer(1), default=200, help="freeform: iterations per stage")
+    f.add_argument("--fit-time", action="store_true",
+                   help="also fit each drop's fall step (smooth relaxation)")
+    f.add_argument("--out", required=True, help="fit.json (drops) or heights.exr (freeform)")
+    f.add_argument("--plot", default=None, help="PNG: fitted caustic, target, convergence")
+    f.add_argument("--seed", type=integer(0), default=0)
+    f.add_argument("--quiet", action="store_true")
+    f.set_defaults(func=main)
 
 
 def main(args) -> int:
     """Run the fit described by the parsed `jaxcaustics fit` arguments; 0 on success.
 
-    Bad arguments raise `ValueError` before any work (the command exits with status 2).
+    Every argument is checked (and the target read) before any fitting or writing; bad ones
+    raise `ValueError` naming the option.
     """
-    from jaxcaustics.image import check_writable
+    from jaxcaustics.image import check_writable, heights_to_image
 
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    if args.freeform:
-        out = check_writable(args.out)
-    else:
-        out = _check_json_path(args.out)
-    plot = check_writable(args.plot) if args.plot else None
-    if plot is not None and plot.suffix.lower() != ".png":
-        raise ValueError(f"--plot must be a .png file, got {str(plot)!r}")
-    if args.size < 4:
-        raise ValueError(f"--size must be >= 4, got {args.size}")
-    if args.resolution is not None and args.resolution < 4:
-        raise ValueError(f"--resolution must be >= 4, got {args.resolution}")
-    if args.drops < 0:
-        raise ValueError(f"--drops must be >= 0, got {args.drops}")
-    if args.steps < 0:
-        raise ValueError(f"--steps must be >= 0, got {args.steps}")
-    if args.starts < 1:
-        raise ValueError(f"--starts must be >= 1, got {args.starts}")
-    if args.iterations < 1:
-        raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    with option("--out"):
+        out = check_writable(args.out, 1) if args.freeform else _check_json_path(args.out)
+    plot = None
+    if args.plot is not None:
+        with option("--plot"):
+            plot = check_writable(args.plot)
+            if plot.suffix.lower() != ".png":
+                raise ValueError(f"must be a .png file, got {str(plot)!r}")
+    check_distinct([("--out", out)] + ([("--plot", plot)] if plot else []), [("target", args.target)])
+    resolution = args.resolution if args.resolution is not None else args.size
+    if args.freeform and resolution != args.size:
+        raise ValueError("--freeform fits the heights on the map grid: --resolution must equal --size")
 
     import numpy as np
 
     import jaxcaustics as jc
     from inverse import fit_drops, fit_heightfield, load_target
-    from inverse.plot import summary_image
+    from inverse.plot import write_summary
 
-    resolution = args.resolution or args.size
-    target = load_target(args.target, resolution)  # validates the image before any fitting
+    with option("target"):
+        target = load_target(args.target, resolution)  # validates the image before any fitting
     if args.freeform:
-        if resolution != args.size:
-            raise ValueError("--freeform fits the heights on the map grid: --resolution must equal --size")
         say(f"fit {args.target}: freeform {resolution}² heightfield")
         fit = fit_heightfield(target, iterations=args.iterations, verbose=not args.quiet)
         h = fit.height
-        from jaxcaustics.cli import heights_to_image
-
-        jc.write_image(out, heights_to_image(h, out))
+        with option("--out"):
+            jc.write_image(out, heights_to_image(h, out))
         image = fit.image / fit.image.mean()
         print(f"wrote {out} ({h.shape[0]}² heights, max |h| = {np.abs(h).max():.4g}); "
               f"SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, {fit.iterations} iterations, "
@@ -73,12 +92,14 @@ def main(args) -> int:
         data = fit.to_json()
         data.update({"target": str(args.target), "size": args.size, "resolution": resolution,
                      "steps": args.steps})
-        write_json(out, data)
+        with option("--out"):
+            write_json(out, data)
         image = fit.image
         print(f"wrote {out}: {args.drops} drops, loss {fit.loss:.3e}, SSIM {fit.ssim:.3f}, "
               f"PSNR {fit.psnr:.2f} dB, {fit.result}, {fit.iterations} iterations, "
               f"{fit.wall_time:.1f} s")
     if plot is not None:
-        jc.write_image(plot, summary_image(image, fit.target, fit.history, fit.stage_ends))
+        with option("--plot"):
+            write_summary(plot, image, fit.target, fit.history, fit.stage_ends)
         print(f"wrote {plot} (fitted caustic | target | convergence)")
     return 0

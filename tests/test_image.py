@@ -143,6 +143,9 @@ def _failing_oiio(mode):
         def close(self):
             return self._real.close()
 
+        def geterror(self):
+            return self._real.geterror()
+
     class ImageOutput:
         @staticmethod
         def create(name):

@@ -17,9 +17,9 @@ half their difference estimates its own noise, reported per `R` beside the error
 subtracted in quadrature in `caustic_error_denoised`). Reference maps are cached under
 `<out>/caustics_reference/`.
 
-The plot `<out>/caustics.png` shows time against caustic error, log-log, one dot per
-configuration (colour by method and samples), the Pareto front joined by a line, labels
-`N/R`; `<out>/caustics.json` holds every number.
+The plot `<out>/caustics.png` (matplotlib) shows time against caustic error, log-log, one dot
+per configuration (colour by method and samples, with a legend), the Pareto front joined by a
+line, labels `N/R`; `<out>/caustics.json` holds every number.
 """
 
 from __future__ import annotations
@@ -139,86 +139,39 @@ def _pareto(points):
     return sorted(front, key=lambda i: points[i][0])
 
 
-def _plot(rows, path: Path):
-    """Log-log time vs caustic error, Pareto front joined, points labelled N/R."""
-    from skimage.draw import disk, line_aa
+def pareto_figure(rows):
+    """A matplotlib `Figure`: time per call against caustic error, log-log, one marker per
+    configuration (colour by method option), the Pareto front joined, points labelled `N/R`."""
+    from matplotlib.figure import Figure
 
-    import jaxcaustics as jc
-
-    w, h, margin = 1100, 800, 90
-    img = np.ones((h, w, 3), np.float32)
-    t = np.log10([r["time_s"] for r in rows])
-    e = np.log10([max(r["caustic_error"], 1e-6) for r in rows])
-    t0, t1 = np.floor(t.min()), np.ceil(t.max())
-    e0, e1 = np.floor(e.min()), np.ceil(e.max())
-    t1, e1 = max(t1, t0 + 1), max(e1, e0 + 1)
-
-    def xy(tt, ee):
-        x = margin + (tt - t0) / (t1 - t0) * (w - 2 * margin)
-        y = h - margin - (ee - e0) / (e1 - e0) * (h - 2 * margin)
-        return int(round(x)), int(round(y))
-
-    def seg(p, q, colour, width=1):
-        for d in range(-(width // 2), width // 2 + 1):
-            rr, cc, val = line_aa(p[1] + d, p[0], q[1] + d, q[0])
-            ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-            img[rr[ok], cc[ok]] = (1 - val[ok, None]) * img[rr[ok], cc[ok]] + val[ok, None] * np.asarray(colour)
-
-    grey = (0.85, 0.85, 0.85)
-    for k in np.arange(t0, t1 + 1):  # decades
-        seg(xy(k, e0), xy(k, e1), grey)
-    for k in np.arange(e0, e1 + 1):
-        seg(xy(t0, k), xy(t1, k), grey)
-    seg(xy(t0, e0), xy(t1, e0), (0, 0, 0), 2)
-    seg(xy(t0, e0), xy(t0, e1), (0, 0, 0), 2)
-    palette = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
-               (0.58, 0.4, 0.74), (0.55, 0.34, 0.29)]
-    keys = sorted({r["option"] for r in rows})
-    colour = {k: palette[i % len(palette)] for i, k in enumerate(keys)}
+    fig = Figure(figsize=(10, 7), layout="constrained")
+    ax = fig.add_subplot()
+    t = np.array([r["time_s"] for r in rows]) * 1e3
+    e = np.array([max(r["caustic_error"], 1e-6) for r in rows]) * 100
+    for k, key in enumerate(sorted({r["option"] for r in rows})):
+        idx = [i for i, r in enumerate(rows) if r["option"] == key]
+        ax.scatter(t[idx], e[idx], s=40, color=f"C{k % 10}", label=key, zorder=3)
     front = _pareto(list(zip(t, e)))
-    for a, b in zip(front, front[1:]):
-        seg(xy(t[a], e[a]), xy(t[b], e[b]), (0.2, 0.2, 0.2), 3)
-    texts = []
+    ax.plot(t[front], e[front], color="0.2", lw=1.5, zorder=2, label="Pareto front")
+    ax.scatter(t[front], e[front], s=110, facecolors="none", edgecolors="0.1", zorder=4)
     for i, r in enumerate(rows):
-        x, y = xy(t[i], e[i])
-        rad = 9 if i in front else 6
-        if i in front:
-            rr, cc = disk((y, x), rad + 3, shape=(h, w))
-            img[rr, cc] = 0
-        rr, cc = disk((y, x), rad, shape=(h, w))
-        img[rr, cc] = colour[r["option"]]
-        if r["default"]:
-            rr, cc = disk((y, x), 3, shape=(h, w))
-            img[rr, cc] = 1
-        texts.append((x + 11, y + 5, f"{r['n']}/{r['r']}", 14, (0.1, 0.1, 0.1)))
-    for k in np.arange(t0, t1 + 1):
-        x, y = xy(k, e0)
-        texts.append((x - 25, y + 25, f"{1e3 * 10**k:g} ms", 16, (0, 0, 0)))
-    for k in np.arange(e0, e1 + 1):
-        x, y = xy(t0, k)
-        texts.append((8, y + 5, f"{100 * 10**k:g}%", 16, (0, 0, 0)))
-    texts.append((w // 2 - 160, h - 20, "time per call (forward, after jit)", 18, (0, 0, 0)))
-    texts.append((margin, 30, "floor_caustics: caustic error vs reference against run time", 20, (0, 0, 0)))
-    texts.append((margin, 55, "labels N/R; ringed: Pareto front; white dot: default samples", 16, (0, 0, 0)))
-    for i, k in enumerate(keys):
-        texts.append((w - 330, 90 + 24 * i, "o " + k, 18, colour[k]))
-    img = _render_text(img, texts)
-    jc.write_image(path, img)
+        ax.annotate(f"{r['n']}/{r['r']}", (t[i], e[i]), xytext=(5, 4), textcoords="offset points",
+                    fontsize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time per call, forward after jit (ms)")
+    ax.set_ylabel("caustic error ‖a − b‖ / ‖b − 1‖ against the reference (%)")
+    ax.set_title("floor_caustics: caustic error against run time (labels N/R; ringed: Pareto front)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="best")
+    return fig
 
 
-def _render_text(img, texts):
-    """Labels via OpenImageIO's `render_text` where it works; else the picture without them."""
-    try:
-        import OpenImageIO as oiio
+def _plot(rows, path: Path):
+    """Write `pareto_figure(rows)` to `path` (atomically, verified)."""
+    from jaxcaustics.image import write_figure
 
-        buf = oiio.ImageBuf(oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.FLOAT))
-        buf.set_pixels(oiio.ROI(), np.ascontiguousarray(img))
-        for x, y, s, size, colour in texts:
-            if not oiio.ImageBufAlgo.render_text(buf, int(x), int(y), s, int(size), "", tuple(colour)):
-                return img
-        return np.asarray(buf.get_pixels(oiio.FLOAT)).reshape(img.shape)
-    except Exception:  # noqa: BLE001 - labels are a nicety
-        return img
+    write_figure(path, pareto_figure(rows), dpi=110)
 
 
 def main(args) -> int:
