@@ -163,7 +163,7 @@ def _unavailable(sub, name: str, why: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The `jaxcaustics` parser, with every subcommand registered in `jaxcaustics.commands`."""
     p = Parser(prog="jaxcaustics", description="Differentiable water simulation and caustics in JAX.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", required=True, metavar="command")
     for name, ep in sorted(_registered(COMMANDS).items()):
         try:
             add = ep.load()
@@ -180,8 +180,12 @@ def _one_line(e: BaseException) -> str:
 
 
 def main(argv=None) -> int:
-    """Entry point of the `jaxcaustics` command; returns the exit status."""
-    args = build_parser().parse_args(argv)
+    """Entry point of the `jaxcaustics` command; returns the exit status (argument errors
+    and `--help` return it too, rather than raising `SystemExit`)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     prefix = f"jaxcaustics {args.command}: error:"
     try:
         return args.func(args)

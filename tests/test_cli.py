@@ -106,18 +106,218 @@ def test_unwritable_output_fails_before_work(tmp_path, monkeypatch, capsys):
 @pytest.mark.parametrize(
     "extra,match",
     [
-        (["--size", "1"], "--size must be >= 2"),
-        (["--steps", "-1"], "--steps must be >= 0"),
-        (["--save-every", "0"], "--save-every must be >= 1"),
+        (["--size", "1"], "argument --size: must be >= 2, got 1"),
+        (["--size", "2.5"], "argument --size: must be an integer, got '2.5'"),
+        (["--steps", "-1"], "argument --steps: must be >= 0, got -1"),
+        (["--save-every", "0"], "argument --save-every: must be >= 1, got 0"),
+        (["--drops", "-1"], "argument --drops: must be >= 0, got -1"),
+        (["--seed", "-3"], "argument --seed: must be >= 0, got -3"),
+        (["--resolution", "-5"], "argument --resolution: must be >= 1, got -5"),
+        (["--resolution", "0"], "argument --resolution: must be >= 1, got 0"),
+        (["--depth", "0"], "argument --depth: must be > 0, got 0"),
+        (["--depth", "nan"], "argument --depth: must be finite"),
+        (["--save-every", "2", "--depth", "-1"], "argument --depth: must be > 0, got -1"),
+        (["--caustics", "c.png", "--depth", "0"], "argument --depth: must be > 0"),
+        (["--attenuation", "1.5"], "argument --attenuation: must be <= 1"),
+        (["--coupling", "0"], "argument --coupling: must be > 0"),
+        (["--coupling", "inf"], "argument --coupling: must be finite"),
         (["--coupling", "0.6", "--attenuation", "1.0"], "stability bound"),
+        (["--boundary", "wrap"], "argument --boundary: invalid choice"),
     ],
 )
-def test_bad_arguments_exit_2(tmp_path, capsys, extra, match):
+def test_bad_arguments_exit_2_before_writing(tmp_path, monkeypatch, capsys, extra, match):
+    def no_work(*a, **k):
+        raise AssertionError("simulate ran before the arguments were checked")
+
+    monkeypatch.setattr(jaxcaustics, "simulate", no_work)
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "h.png"
     code = cli.main(["simulate", "--size", "16", "--steps", "5", "--out", str(out), "--quiet", *extra])
     assert code == 2
-    assert match in capsys.readouterr().err
-    assert not out.exists()
+    err = capsys.readouterr().err
+    assert match in err
+    _assert_one_line(err, "simulate")
+    assert list(tmp_path.iterdir()) == []
+
+
+def _assert_one_line(err: str, command: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"jaxcaustics {command}: error: "), err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--out", "x.png", "--caustics", "x.png"], "--caustics 'x.png' is the same file as --out 'x.png'"),
+        (["--out", "x.png", "--caustics", "./sub/../x.png"], "is the same file as --out"),
+        (["--out", "a.png", "--caustics", "a_0001.png", "--save-every", "2"],
+         "--out frame 1 'a_0001.png' is the same file as --caustics"),
+        (["--out", "a_0002.png", "--caustics", "a.png", "--save-every", "2"],
+         "--caustics frame 2 'a_0002.png' is the same file as --out"),
+    ],
+)
+def test_colliding_outputs_refused(tmp_path, monkeypatch, capsys, extra, match):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    code = cli.main(["simulate", "--size", "8", "--steps", "4", "--quiet", *extra])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert match in err
+    _assert_one_line(err, "simulate")
+    assert [p.name for p in tmp_path.iterdir()] == ["sub"]
+
+
+def test_fit_output_equal_to_input_refused(tmp_path, capsys):
+    target = tmp_path / "t.exr"
+    jc.write_image(target, np.ones((8, 8), np.float32))
+    before = target.read_bytes()
+    assert cli.main(["fit", str(target), "--freeform", "--size", "8", "--out", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "would overwrite the input target" in err
+    _assert_one_line(err, "fit")
+    out = tmp_path / "h.png"
+    assert cli.main(["fit", str(target), "--freeform", "--size", "8", "--out", str(out),
+                     "--plot", str(tmp_path / "." / "h.png")]) == 2
+    err = capsys.readouterr().err
+    assert "--plot" in err and "is the same file as --out" in err
+    assert cli.main(["fit", str(target), "--size", "8", "--out", str(tmp_path / "f.json"),
+                     "--plot", str(target)]) == 2
+    assert "--plot" in capsys.readouterr().err
+    assert target.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["t.exr"]
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--drops", "0"], "argument --drops: must be >= 1"),
+        (["--starts", "0"], "argument --starts: must be >= 1"),
+        (["--size", "-4"], "argument --size: must be >= 4"),
+        (["--resolution", "0"], "argument --resolution: must be >= 4"),
+        (["--iterations", "0"], "argument --iterations: must be >= 1"),
+        (["--seed", "-1"], "argument --seed: must be >= 0"),
+        (["--freeform", "--resolution", "12", "--out", "h.exr"], "--resolution must equal --size"),
+        (["--out", "f.txt"], "--out: must be a .json file"),
+        (["--plot", "p.exr"], "--plot: must be a .png file"),
+    ],
+)
+def test_fit_bad_arguments(tmp_path, monkeypatch, capsys, extra, match):
+    monkeypatch.chdir(tmp_path)
+    jc.write_image(tmp_path / "t.png", np.full((8, 8), 0.5, np.float32))
+    code = cli.main(["fit", "t.png", "--size", "8", "--out", "f.json", *extra])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert match in err
+    _assert_one_line(err, "fit")
+    assert [p.name for p in tmp_path.iterdir()] == ["t.png"]
+
+
+def test_fit_unreadable_target(tmp_path, capsys):
+    bad = tmp_path / "t.png"
+    bad.write_bytes(b"not an image" * 20)
+    assert cli.main(["fit", str(bad), "--size", "8", "--out", str(tmp_path / "f.json")]) == 2
+    err = capsys.readouterr().err
+    assert "target:" in err and "t.png" in err
+    _assert_one_line(err, "fit")
+
+
+def _fail_with(exc):
+    def fail(*a, **k):
+        raise exc
+
+    return fail
+
+
+@pytest.mark.parametrize(
+    "exc,code,match",
+    [
+        (MemoryError(), 1, "out of memory"),
+        (PermissionError(13, "Permission denied"), 1, "--out: [Errno 13] Permission denied"),
+        (OSError(28, "No space left on device"), 1, "--out: [Errno 28] No space left on device"),
+        (RuntimeError("RESOURCE_EXHAUSTED: Out of memory\nwhile allocating"), 1, "out of memory"),
+        (KeyboardInterrupt(), 130, "interrupted"),
+    ],
+)
+def test_runtime_failures_are_one_line(tmp_path, monkeypatch, capsys, exc, code, match):
+    monkeypatch.setattr(jaxcaustics, "write_image", _fail_with(exc))
+    out = tmp_path / "h.exr"
+    assert cli.main(["simulate", "--size", "8", "--steps", "1", "--out", str(out), "--quiet"]) == code
+    err = capsys.readouterr().err
+    assert match in err
+    _assert_one_line(err, "simulate")
+
+
+@pytest.mark.parametrize(
+    "setup,out,match",
+    [
+        (lambda d: (d / "dir.png").mkdir(), "dir.png", "--out: output path 'dir.png' is a directory"),
+        (lambda d: (d / "file").write_text("x"), "file/h.png", "--out: output directory 'file' is a file"),
+        (lambda d: None, "missing/h.png", "--out: output directory 'missing' does not exist"),
+        (lambda d: None, "h.hdr", "--out: cannot write a 1-channel image as 'h.hdr'"),
+        (lambda d: None, "h.xyz", "--out: unsupported image format '.xyz'"),
+        (lambda d: None, "/proc/h.png", "--out: output directory '/proc' is not writable"),
+    ],
+)
+def test_bad_output_paths_subprocess(tmp_path, setup, out, match):
+    setup(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = subprocess.run([str(SCRIPT), "simulate", "--size", "8", "--steps", "1", "--out", out, "--quiet"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert match in r.stderr
+    _assert_one_line(r.stderr, "simulate")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_bench_checks_out_before_running(tmp_path, monkeypatch, capsys):
+    from jaxcaustics.benchmarks import water
+
+    monkeypatch.setattr(water, "main", _fail_with(AssertionError("the benchmark ran")))
+    (tmp_path / "file").write_text("x")
+    for out, match in ((tmp_path / "file", "is a file, not a folder"),
+                       (tmp_path / "file" / "sub", "is a file"),
+                       (Path("/proc/bench"), "is not writable")):
+        assert cli.main(["bench", "water", "--quick", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"--out: " in err and match in err, err
+        _assert_one_line(err, "bench")
+
+
+def test_registry_lists_commands_and_benchmarks():
+    from importlib.metadata import entry_points
+
+    commands = {ep.name: ep.value for ep in entry_points(group=cli.COMMANDS)}
+    assert commands == {"simulate": "jaxcaustics.cli:add_simulate", "bench": "jaxcaustics.cli:add_bench",
+                        "fit": "inverse.cli:add_parser"}
+    benchmarks = {ep.name: ep.value for ep in entry_points(group=cli.BENCHMARKS)}
+    assert benchmarks == {"water": "jaxcaustics.benchmarks.water:main",
+                          "caustics": "jaxcaustics.benchmarks.caustics:main",
+                          "inverse": "inverse.bench:main"}
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+    assert set(sub.choices) == {"simulate", "bench", "fit"}
+    bench = next(a for a in sub.choices["bench"]._actions if a.dest == "what")
+    assert set(bench.choices) == {"water", "caustics", "inverse"}
+
+
+def test_broken_plugin_does_not_break_the_others(monkeypatch, capsys):
+    from importlib.metadata import EntryPoint
+
+    real = cli.entry_points
+
+    def fake(group):
+        eps = list(real(group=group))
+        if group == cli.COMMANDS:
+            eps.append(EntryPoint("broken", "no_such_module_xyz:add", cli.COMMANDS))
+        return eps
+
+    monkeypatch.setattr(cli, "entry_points", fake)
+    assert cli.main(["simulate", "--help"]) == 0
+    assert "--size" in capsys.readouterr().out
+    assert cli.main(["broken"]) == 1
+    err = capsys.readouterr().err
+    assert "broken command is unavailable" in err and "no_such_module_xyz" in err
+    _assert_one_line(err, "broken")
 
 
 def test_subprocess_simulate(tmp_path):
@@ -128,13 +328,17 @@ def test_subprocess_simulate(tmp_path):
     r = _run("simulate", "--size", "16", "--out", str(tmp_path / "nope" / "h.png"))
     assert r.returncode == 2
     assert "does not exist" in r.stderr
+    _assert_one_line(r.stderr, "simulate")
 
 
 def test_progress_bar_on_stderr(tmp_path, capsys):
     out = tmp_path / "h.exr"
     assert cli.main(["simulate", "--size", "16", "--steps", "4", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "simulate [" in err and "4/4" in err
+    assert "simulate" in err and "4/4" in err  # tqdm's final state
+    assert err.count("\r") <= 3  # not a terminal: no stream of redraws (start, end)
+    assert cli.main(["simulate", "--size", "16", "--steps", "4", "--out", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
 
 
 def test_simulate_writes_floor_caustics(tmp_path):
