@@ -183,3 +183,132 @@ def test_successful_write_replaces_and_leaves_no_temp(tmp_path):
     np.testing.assert_array_equal(jc.read_image(target), _gray(2))
     assert [p.name for p in tmp_path.iterdir()] == ["a.exr"]
     assert os.stat(target).st_mode & 0o777 == 0o644
+
+
+def _wrong_pixels_oiio():
+    """A stand-in for OpenImageIO whose writer reports success but stores other pixels."""
+
+    class Output:
+        def __init__(self, real):
+            self._real = real
+
+        def open(self, name, spec):
+            return self._real.open(name, spec)
+
+        def write_image(self, pixels):
+            return self._real.write_image(np.ascontiguousarray(pixels[::-1]))  # flipped rows
+
+        def close(self):
+            return self._real.close()
+
+        def geterror(self):
+            return self._real.geterror()
+
+    class ImageOutput:
+        @staticmethod
+        def create(name):
+            real = oiio.ImageOutput.create(name)
+            return None if real is None else Output(real)
+
+    fake = types.SimpleNamespace(**{k: getattr(oiio, k) for k in dir(oiio) if not k.startswith("__")})
+    fake.ImageOutput = ImageOutput
+    return fake
+
+
+@pytest.mark.parametrize("name", ["a.png", "a.exr"])
+def test_write_is_verified_against_the_data(tmp_path, monkeypatch, name):
+    target = tmp_path / name
+    jc.write_image(target, _gray(5))
+    before = target.read_bytes()
+    monkeypatch.setattr(image, "oiio", _wrong_pixels_oiio())
+    with pytest.raises(OSError, match=rf"cannot write '.*{name}'.*differ"):
+        jc.write_image(target, _gray(6))
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == [name]
+
+
+def test_format_that_cannot_hold_the_channels_is_refused_before_writing(tmp_path):
+    with pytest.raises(ValueError, match=r"cannot write a 1-channel image as '.*a\.hdr'"):
+        jc.write_image(tmp_path / "a.hdr", _gray())
+    with pytest.raises(ValueError, match="1-channel"):
+        image.check_writable(tmp_path / "a.hdr", 1)
+    assert image.check_writable(tmp_path / "a.hdr", 3) == tmp_path / "a.hdr"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_lossy_format_is_checked_by_shape(tmp_path):
+    a = _rgb(3) * 4.0  # RGBE (.hdr) keeps about 8 bits of mantissa: not value for value
+    jc.write_image(tmp_path / "a.hdr", a)
+    b = jc.read_image(tmp_path / "a.hdr")
+    assert b.shape == a.shape
+    np.testing.assert_allclose(b, a, rtol=2.0**-7, atol=4.0 * 2.0**-8)
+
+
+def test_heights_and_caustics_to_image():
+    h = np.array([[-0.2, 0.0], [0.1, 0.2]])
+    np.testing.assert_array_equal(image.heights_to_image(h, "h.exr"), h)
+    np.testing.assert_allclose(image.heights_to_image(h, "h.png"), [[0.0, 0.5], [0.75, 1.0]])
+    np.testing.assert_array_equal(image.heights_to_image(np.zeros((2, 2)), "h.png"), np.full((2, 2), 0.5))
+    c = np.array([[0.0, 1.0], [2.0, 3.0]])
+    np.testing.assert_array_equal(image.caustics_to_image(c, "c.exr"), c)
+    np.testing.assert_allclose(image.caustics_to_image(c, "c.png"), c / 2)
+
+
+def _figure():
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 1.5))
+    fig.add_subplot().plot([0, 1], [1, 0])
+    return fig
+
+
+def test_write_figure_atomic(tmp_path):
+    path = tmp_path / "f.png"
+    image.write_figure(path, _figure(), dpi=50)
+    img = jc.read_image(path)
+    assert img.shape == (75, 100, 4)
+    assert [p.name for p in tmp_path.iterdir()] == ["f.png"]
+    with pytest.raises(ValueError, match=r"unsupported figure format '\.xyz'"):
+        image.write_figure(tmp_path / "f.xyz", _figure())
+    with pytest.raises(ValueError, match="does not exist"):
+        image.write_figure(tmp_path / "missing" / "f.png", _figure())
+    assert [p.name for p in tmp_path.iterdir()] == ["f.png"]
+
+
+def test_fit_summary_figure(tmp_path):
+    from inverse.plot import summary_figure, write_summary
+
+    rng = np.random.default_rng(0)
+    img, target = rng.uniform(0.5, 1.5, (8, 8)), rng.uniform(0.5, 1.5, (8, 8))
+    history = np.geomspace(1.0, 1e-3, 30)
+    fig = summary_figure(img, target, history, stage_ends=(9, 29))
+    fitted, tgt, loss = fig.axes[:3]
+    assert (fitted.get_title(), tgt.get_title(), loss.get_title()) == ("fitted caustic", "target", "convergence")
+    assert loss.get_yscale() == "log" and loss.get_xlabel() == "iteration" and loss.get_ylabel() == "loss"
+    np.testing.assert_array_equal(loss.lines[0].get_ydata(), history)
+    assert [ln.get_xdata()[0] for ln in loss.lines[1:]] == [9]  # the stage end between the two stages
+    np.testing.assert_array_equal(fitted.images[0].get_array(), img)
+    assert fitted.images[0].get_clim() == (0.0, target.max())
+    path = tmp_path / "fit.png"
+    write_summary(path, img, target, history, (9, 29), dpi=40)
+    assert jc.read_image(path).ndim == 3 and [p.name for p in tmp_path.iterdir()] == ["fit.png"]
+
+
+def test_caustics_pareto_figure(tmp_path):
+    from jaxcaustics.benchmarks import caustics as bench
+
+    rows = [dict(time_s=t, caustic_error=e, option=o, n=n, r=2 * n, default=True)
+            for t, e, o, n in ((1e-3, 0.2, "a", 32), (2e-3, 0.1, "a", 64), (3e-3, 0.15, "b", 64),
+                               (1e-2, 0.05, "b", 128))]
+    fig = bench.pareto_figure(rows)
+    ax = fig.axes[0]
+    assert ax.get_xscale() == "log" and ax.get_yscale() == "log"
+    assert "time" in ax.get_xlabel() and "error" in ax.get_ylabel()
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["a", "b", "Pareto front"]
+    front = ax.lines[0]
+    np.testing.assert_allclose(front.get_xdata(), [1.0, 2.0, 10.0])  # ms; (3 ms, 15 %) is dominated
+    assert sorted(t.get_text() for t in ax.texts) == ["128/256", "32/64", "64/128", "64/128"]
+    bench._plot(rows, tmp_path / "caustics.png")
+    assert jc.read_image(tmp_path / "caustics.png").ndim == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["caustics.png"]
