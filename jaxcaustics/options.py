@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import os
 import sys
-
-from .files import same_file
+from pathlib import Path
 
 
 def integer(lo: int | None = None, hi: int | None = None):
@@ -68,20 +68,46 @@ def option(name: str):
         raise OSError(f"{name}: {e}") from e
 
 
+@functools.lru_cache(maxsize=64)
+def _resolved_folder(folder: str) -> str:
+    """`folder` (absolute) with its links resolved."""
+    return str(Path(folder).resolve())
+
+
+def _identities(path: str):
+    """Keys under which two paths are the same file: the path with its folder resolved, and the
+    inode of an existing file (symbolic and hard links, case-insensitive file systems)."""
+    folder, name = os.path.split(os.path.join(os.getcwd(), path))  # not normalised: links first
+    keys = [("path", os.path.join(_resolved_folder(folder), name))]
+    try:
+        st = os.stat(path)
+        keys.append(("inode", (st.st_dev, st.st_ino)))
+    except OSError:
+        pass
+    return keys
+
+
 def check_distinct(outputs, inputs=()) -> None:
     """Raise `ValueError` if two outputs, or an output and an input, are the same file.
 
     `outputs` and `inputs` are `(option, path)` pairs; paths are compared resolved (and by inode
-    where both exist), so `x.png` and `./x.png` collide.
+    where they exist), so `x.png` and `./x.png` collide. Linear in the number of paths.
     """
-    outputs = [(name, os.fspath(p)) for name, p in outputs]
-    for k, (name, path) in enumerate(outputs):
-        for other, other_path in outputs[:k]:
-            if same_file(path, other_path):
+    seen = {}
+    for name, path in inputs:
+        for key in _identities(os.fspath(path)):
+            seen.setdefault(key, ("input", name, os.fspath(path)))
+    for name, path in outputs:
+        path = os.fspath(path)
+        keys = _identities(path)
+        for key in keys:
+            if key in seen:
+                kind, other, other_path = seen[key]
+                if kind == "input":
+                    raise ValueError(f"{name} {path!r} would overwrite the input {other} {other_path!r}")
                 raise ValueError(f"{name} {path!r} is the same file as {other} {other_path!r}")
-        for other, other_path in inputs:
-            if same_file(path, other_path):
-                raise ValueError(f"{name} {path!r} would overwrite the input {other} {os.fspath(other_path)!r}")
+        for key in keys:
+            seen[key] = ("output", name, path)
 
 
 def progress(total: int, desc: str, *, quiet: bool = False):
