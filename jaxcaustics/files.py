@@ -127,17 +127,6 @@ def check_output_folder(path) -> Path:
     return path
 
 
-def same_file(a, b) -> bool:
-    """Whether paths `a` and `b` name the same file (resolved paths, or the same inode)."""
-    a, b = Path(os.fspath(a)), Path(os.fspath(b))
-    if a.resolve() == b.resolve():
-        return True
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return False
-
-
 def write_bytes(path, data: bytes) -> None:
     """Write `data` to `path` atomically; the bytes on disk are read back and compared."""
     data = bytes(data)

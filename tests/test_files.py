@@ -92,13 +92,23 @@ def test_check_output_dir_file_as_folder(tmp_path):
         files.check_output_dir(tmp_path / "f" / "a.png")
 
 
-def test_same_file(tmp_path):
+def test_check_distinct_sees_links(tmp_path):
+    from jaxcaustics.options import check_distinct
+
     a = tmp_path / "a.png"
-    assert files.same_file(a, tmp_path / "." / "a.png")
-    assert not files.same_file(a, tmp_path / "b.png")
+    check_distinct([("--out", a), ("--caustics", tmp_path / "b.png")], [("target", tmp_path / "t.png")])
+    with pytest.raises(ValueError, match="--caustics .* is the same file as --out"):
+        check_distinct([("--out", a), ("--caustics", tmp_path / "." / "a.png")])
     a.write_text("x")
     os.link(a, tmp_path / "hard.png")
-    assert files.same_file(a, tmp_path / "hard.png")
+    os.symlink(a, tmp_path / "soft.png")
+    (tmp_path / "dir").mkdir()
+    os.symlink(tmp_path / "dir", tmp_path / "linked")
+    for other in ("hard.png", "soft.png"):
+        with pytest.raises(ValueError, match=f"--out '.*{other}' would overwrite the input target"):
+            check_distinct([("--out", tmp_path / other)], [("target", a)])
+    with pytest.raises(ValueError, match="same file"):
+        check_distinct([("--out", tmp_path / "dir" / "h.png"), ("--plot", tmp_path / "linked" / "h.png")])
 
 
 # -- a full disk ------------------------------------------------------------------------------
