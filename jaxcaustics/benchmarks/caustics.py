@@ -143,6 +143,7 @@ def pareto_figure(rows):
     """A matplotlib `Figure`: time per call against caustic error, log-log, one marker per
     configuration (colour by method option), the Pareto front joined, points labelled `N/R`."""
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FormatStrFormatter
 
     fig = Figure(figsize=(10, 7), layout="constrained")
     ax = fig.add_subplot()
@@ -159,6 +160,9 @@ def pareto_figure(rows):
                     fontsize=8)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    for axis in (ax.xaxis, ax.yaxis):  # plain numbers (0.2 ms, 30 %), not 2×10⁻¹
+        axis.set_major_formatter(FormatStrFormatter("%g"))
+        axis.set_minor_formatter(FormatStrFormatter("%g"))
     ax.set_xlabel("time per call, forward after jit (ms)")
     ax.set_ylabel("caustic error ‖a − b‖ / ‖b − 1‖ against the reference (%)")
     ax.set_title("floor_caustics: caustic error against run time (labels N/R; ringed: Pareto front)")
