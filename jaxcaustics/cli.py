@@ -160,11 +160,29 @@ def _unavailable(sub, name: str, why: str) -> None:
     p.set_defaults(func=fail)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The `jaxcaustics` parser, with every subcommand registered in `jaxcaustics.commands`."""
+def _wanted(argv, names) -> str | None:
+    """The subcommand `argv` names (its first non-option word), if it is a registered one."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in names else None
+    return None
+
+
+def build_parser(argv=None) -> argparse.ArgumentParser:
+    """The `jaxcaustics` parser with the subcommands registered in `jaxcaustics.commands`.
+
+    Given the `argv` to parse, only the named subcommand's registration is loaded (others get
+    a placeholder), so running one command imports no other command's package; without a
+    command (`--help`) every registration is loaded for its help line.
+    """
     p = Parser(prog="jaxcaustics", description="Differentiable water simulation and caustics in JAX.")
     sub = p.add_subparsers(dest="command", required=True, metavar="command")
-    for name, ep in sorted(_registered(COMMANDS).items()):
+    registered = _registered(COMMANDS)
+    wanted = None if argv is None else _wanted(argv, registered)
+    for name, ep in sorted(registered.items()):
+        if wanted is not None and name != wanted:
+            sub.add_parser(name, add_help=False)  # not loaded: only its name is needed here
+            continue
         try:
             add = ep.load()
         except Exception as e:  # noqa: BLE001 - a broken plugin must not break the others
@@ -182,8 +200,9 @@ def _one_line(e: BaseException) -> str:
 def main(argv=None) -> int:
     """Entry point of the `jaxcaustics` command; returns the exit status (argument errors
     and `--help` return it too, rather than raising `SystemExit`)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(argv).parse_args(argv)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     prefix = f"jaxcaustics {args.command}: error:"

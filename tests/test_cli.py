@@ -16,6 +16,8 @@ from jaxcaustics.scenes import default_drops
 
 SCRIPT = Path(sys.executable).with_name("jaxcaustics")  # the installed console script
 F32 = dict(rtol=1e-5, atol=1e-7)  # float32 rounding (fused vs single-step paths)
+NEEDS_PROC = pytest.mark.skipif(not Path("/proc/self").exists(),
+                                reason="needs Linux /proc (a folder that takes no new files, even from root)")
 
 
 def _run(*args):
@@ -256,18 +258,27 @@ def test_runtime_failures_are_one_line(tmp_path, monkeypatch, capsys, exc, code,
         (lambda d: None, "missing/h.png", "--out: output directory 'missing' does not exist"),
         (lambda d: None, "h.hdr", "--out: cannot write a 1-channel image as 'h.hdr'"),
         (lambda d: None, "h.xyz", "--out: unsupported image format '.xyz'"),
-        (lambda d: None, "/proc/h.png", "--out: output directory '/proc' is not writable"),
+        pytest.param(lambda d: None, "/proc/h.png", "--out: output directory '/proc' is not writable",
+                     marks=NEEDS_PROC),
     ],
 )
-def test_bad_output_paths_subprocess(tmp_path, setup, out, match):
+def test_bad_output_paths(tmp_path, monkeypatch, capsys, setup, out, match):
     setup(tmp_path)
+    monkeypatch.chdir(tmp_path)
     before = sorted(p.name for p in tmp_path.iterdir())
-    r = subprocess.run([str(SCRIPT), "simulate", "--size", "8", "--steps", "1", "--out", out, "--quiet"],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert r.returncode == 2, r.stderr
-    assert match in r.stderr
-    _assert_one_line(r.stderr, "simulate")
+    assert cli.main(["simulate", "--size", "8", "--steps", "1", "--out", out, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    _assert_one_line(err, "simulate")
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_running_a_command_loads_only_its_registration():
+    code = ("import sys; from jaxcaustics import cli; rc = cli.main(['simulate', '--help']); "
+            "print(rc, 'inverse' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "0 False"
 
 
 def test_bench_checks_out_before_running(tmp_path, monkeypatch, capsys):
@@ -275,9 +286,10 @@ def test_bench_checks_out_before_running(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(water, "main", _fail_with(AssertionError("the benchmark ran")))
     (tmp_path / "file").write_text("x")
-    for out, match in ((tmp_path / "file", "is a file, not a folder"),
-                       (tmp_path / "file" / "sub", "is a file"),
-                       (Path("/proc/bench"), "is not writable")):
+    cases = [(tmp_path / "file", "is a file, not a folder"), (tmp_path / "file" / "sub", "is a file")]
+    if Path("/proc/self").exists():  # Linux: /proc takes no new files, even from root
+        cases.append((Path("/proc/bench"), "is not writable"))
+    for out, match in cases:
         assert cli.main(["bench", "water", "--quick", "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert f"--out: " in err and match in err, err
