@@ -292,7 +292,7 @@ def test_bench_checks_out_before_running(tmp_path, monkeypatch, capsys):
     for out, match in cases:
         assert cli.main(["bench", "water", "--quick", "--out", str(out)]) == 2
         err = capsys.readouterr().err
-        assert f"--out: " in err and match in err, err
+        assert "--out: " in err and match in err, err
         _assert_one_line(err, "bench")
 
 

@@ -14,10 +14,8 @@ import sys
 import textwrap
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-import jaxcaustics as jc
 from jaxcaustics import files
 
 
@@ -115,7 +113,6 @@ def test_check_distinct_sees_links(tmp_path):
 
 CHILD_PRELUDE = """
 import json, os, subprocess, sys
-import numpy as np
 d = sys.argv[1]
 
 def fill():
