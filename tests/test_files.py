@@ -113,6 +113,7 @@ def test_check_distinct_sees_links(tmp_path):
 
 CHILD_PRELUDE = """
 import json, os, subprocess, sys
+import numpy as np
 d = sys.argv[1]
 
 def fill():
