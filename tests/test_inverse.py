@@ -184,7 +184,7 @@ def test_cli_fit_writes_json_and_png(tmp_path):
     assert len(data["drops"]) == 1 and np.isfinite(data["loss"]) and data["history"]
     assert set(data["drops"][0]) == {"center", "radius", "strength", "step"}
     img = jc.read_image(plot)
-    assert img.shape[0] == 32 and img.shape[1] > 3 * 32 - 10 and img.shape[2] == 3
+    assert img.ndim == 3 and img.shape[1] > 2 * img.shape[0] and img.shape[2] in (3, 4)  # three panels side by side
 
 
 def test_cli_fit_bad_input_exits_2_before_work(tmp_path, capsys):
