@@ -11,7 +11,7 @@ from .losses import (
     ssim_psnr as ssim_psnr,
 )
 from .model import drop_heights as drop_heights, render_drops as render_drops
-from .optics import Optics as Optics
+from .config import Optics as Optics
 from .params import Bounds as Bounds, constrain as constrain, unconstrain as unconstrain
 from .targets import (
     load_target as load_target,

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from jaxcaustics._checks import check_int
+
 SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
 
 
@@ -20,6 +22,9 @@ def make_solver(solver, rtol: float, atol: float):
     """A solver name (`SOLVERS`) → an optimistix solver; a solver instance passes through."""
     if isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
         return solver
+    if not isinstance(solver, str):
+        raise TypeError(f"solver must be one of {SOLVERS} or an optimistix solver, got "
+                        f"{type(solver).__name__}")
     if solver == "levenberg-marquardt":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     if solver == "gauss-newton":
@@ -95,7 +100,10 @@ STATUS = ("successful", "max_steps_reached", "nonfinite", "failed")
 
 def blur_matrix(resolution: int, sigma: float, dtype) -> jnp.ndarray:
     """`(R, R)` Gaussian blur (σ in pixels, rows summing to 1, edge renormalised): `B @ img @ Bᵀ`."""
-    if sigma <= 0:
+    resolution = check_int("resolution", resolution, minimum=1)
+    if not sigma >= 0:
+        raise ValueError(f"sigma must be >= 0 (pixels), got {sigma}")
+    if sigma == 0:
         return jnp.eye(resolution, dtype=dtype)
     i = jnp.arange(resolution, dtype=dtype)
     w = jnp.exp(-0.5 * ((i[:, None] - i[None, :]) / sigma) ** 2)

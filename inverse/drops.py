@@ -12,12 +12,21 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcaustics as jc
+from jaxcaustics._checks import (
+    as_float_array,
+    check_bool,
+    check_callable,
+    check_grid_size,
+    check_int,
+    check_scalar,
+)
+from jaxcaustics.metrics import caustic_error
 
 from . import init as _init
 from ._solve import STATUS, blur, blur_matrix, make_solver, solve
-from .losses import caustic_error, loss as image_loss, residual as image_residual, ssim_psnr
+from .losses import loss as image_loss, residual as image_residual, ssim_psnr
 from .model import render_drops
-from .optics import Optics
+from .config import Optics
 from .params import Bounds, check_theta, constrain, unconstrain
 from .targets import load_target, prepare_target, resample
 
@@ -35,7 +44,8 @@ class DropFit:
       `"nonfinite"`, `"failed"`).
     - `history`: loss before and after every solver step, all stages in order (each stage at
       its own resolution and blur); `stage_ends[k]` is the index of stage `k`'s last entry.
-    - `ssim`, `psnr` (dB), `caustic_error` (`‖a − b‖/‖b − 1‖`): fit `image` vs `target`.
+    - `ssim`, `psnr` (dB), `caustic_error` (`‖a − b‖/‖b − 1‖`, `jaxcaustics.metrics`): fit
+      `image` vs `target`; NaN for a flat target (no modulation: undefined), `None` in JSON.
     - `iterations`: solver steps, all stages (of the chosen start); `wall_time`: seconds.
     - `image`, `target`: `(R, R)` fitted caustic and the prepared target (mean 1).
     - `start_losses`: per start, the loss after the batched stages (the best is kept).
@@ -76,7 +86,7 @@ class DropFit:
             "result": self.result,
             "ssim": self.ssim,
             "psnr": self.psnr,
-            "caustic_error": self.caustic_error,
+            "caustic_error": self.caustic_error if np.isfinite(self.caustic_error) else None,
             "iterations": self.iterations,
             "wall_time": self.wall_time,
             "solver": self.solver,
@@ -90,22 +100,21 @@ class _Config(eqx.Module):
     steps: int = eqx.field(static=True)
     resolution: int = eqx.field(static=True)
     brightness_independent: bool = eqx.field(static=True)
-    bounds: Bounds = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
 
 @eqx.filter_jit
-def _fit_stage(z0, target, blur_m, water, optics, solver, config: _Config):
+def _fit_stage(z0, target, blur_m, water, optics, bounds, solver, config: _Config):
     """Batched solve of one stage: `z0` `(S, M, K)` → `(z, status, steps, history, loss)`."""
 
     def residual(z, args):
-        target, blur_m, water, optics = args
-        theta = constrain(z, config.bounds, config.steps)
+        target, blur_m, water, optics, bounds = args
+        theta = constrain(z, bounds, config.steps)
         img = render_drops(theta, config.n, config.steps, water, optics, config.resolution)
         return image_residual(blur(img, blur_m), target,
                               brightness_independent=config.brightness_independent)
 
-    args = (target, blur_m, water, optics)
+    args = (target, blur_m, water, optics, bounds)
 
     def one(z):
         z, status, k, hist = solve(solver, residual, z, args, config.max_steps)
@@ -126,10 +135,25 @@ def default_schedule(resolution: int) -> tuple:
     return tuple(stages) + ((resolution, 0.0),)
 
 
-def _check_count(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+def check_schedule(schedule, resolution: int) -> tuple:
+    """A non-empty sequence of `(R_k, σ_k)` pairs: `R_k` integers >= 4 dividing or equal to
+    the target resolution's chain, `σ_k >= 0` finite pixels, the last `R_k` = `resolution`."""
+    if isinstance(schedule, (str, bytes)) or not hasattr(schedule, "__len__"):
+        raise TypeError(f"schedule must be a sequence of (resolution, sigma) pairs, got {schedule!r}")
+    stages = tuple(schedule)
+    if not stages:
+        raise ValueError("schedule must have at least one (resolution, sigma) stage, got an empty one")
+    out = []
+    for k, stage in enumerate(stages):
+        if isinstance(stage, (str, bytes)) or not hasattr(stage, "__len__") or len(stage) != 2:
+            raise ValueError(f"schedule[{k}] must be a (resolution, sigma) pair, got {stage!r}")
+        rk = check_grid_size(f"schedule[{k}] resolution", stage[0], minimum=4)
+        sk = float(check_scalar(f"schedule[{k}] sigma", stage[1], ge=0))
+        out.append((rk, sk))
+    if out[-1][0] != resolution:
+        raise ValueError(f"the last schedule stage must be the target resolution {resolution}, "
+                         f"got {stages[-1]}")
+    return tuple(out)
 
 
 def _init_theta(init, target, n_drops, n, steps, water, optics, bounds, fit_time, rng, dtype):
@@ -143,7 +167,7 @@ def _init_theta(init, target, n_drops, n, steps, water, optics, bounds, fit_time
         r = target.shape[0]
         templates = {}
         for radius in _init.TEMPLATE_RADII:
-            if not bounds.radius[0] <= radius <= bounds.radius[1]:
+            if not float(bounds.radius[0]) <= radius <= float(bounds.radius[1]):
                 continue
             theta = jnp.asarray([[0.0, 0.0, radius, _init.TEMPLATE_STRENGTH]], dtype)
             img = np.asarray(render_drops(theta, n, steps, water, optics, r), np.float64)
@@ -176,15 +200,15 @@ def fit_drops(
     steps: int,
     size: int | None = None,
     resolution: int | None = None,
-    water: jc.WaterParams = jc.WaterParams(),
-    optics: Optics = Optics(),
+    water: jc.WaterParams | None = None,
+    optics: Optics | None = None,
     init="auto",
     solver="levenberg-marquardt",
     starts: int = 4,
     fit_time: bool = False,
     brightness_independent: bool = True,
     schedule=None,
-    bounds: Bounds = Bounds(),
+    bounds: Bounds | None = None,
     max_steps: int = 60,
     rtol: float = 1e-4,
     atol: float = 1e-6,
@@ -209,7 +233,8 @@ def fit_drops(
     - `n_drops`: number of drops `M ≥ 0` (0: flat water, nothing to fit).
     - `steps`: water updates after the drops land (static).
     - `size`: water grid `N` (default the target resolution).
-    - `water`: `jaxcaustics.WaterParams`; `optics`: `inverse.Optics`.
+    - `water`: `jaxcaustics.WaterParams` (default `None`: `WaterParams()`); `optics`:
+      `inverse.Optics` (default `Optics()`); both built at call time.
     - `init`: `"auto"` (matched filter on the target, `inverse.init`), `"random"`, a
       `jaxcaustics.Drops` or an `(M, 4|5)` array `(x, z, radius, strength[, fall_time])`.
       Further starts are random perturbations of it.
@@ -219,19 +244,29 @@ def fit_drops(
     - `fit_time`: also fit each drop's fall time (smooth two-step relaxation, `inverse.model`).
     - `brightness_independent`: compare `img/mean(img)` with `target/mean(target)`.
     - `schedule`: `((R_k, σ_k), …)` stages, see `default_schedule`.
-    - `bounds`: `inverse.Bounds` physical ranges (by reparameterisation).
-    - `max_steps`: solver steps per stage; `rtol`, `atol`: solver tolerances (last stage;
-      coarse stages use 10× looser ones).
+    - `bounds`: `inverse.Bounds` physical ranges (by reparameterisation; default `Bounds()`).
+    - `max_steps`: solver steps per stage (>= 1); `rtol`, `atol`: solver tolerances, finite
+      and > 0 (last stage; coarse stages use 10× looser ones).
     - `callback`: called after each stage with a dict (`stage`, `resolution`, `sigma`,
       `losses`, `steps`, `seconds`); `verbose` prints the same.
 
     **Returns:** a `DropFit`.
     """
     started = time.perf_counter()
-    n_drops = _check_count("n_drops", n_drops, 0)
-    steps = _check_count("steps", steps, 0)
-    starts = _check_count("starts", starts, 1)
-    max_steps = _check_count("max_steps", max_steps, 1)
+    n_drops = check_int("n_drops", n_drops, minimum=0)
+    steps = check_int("steps", steps, minimum=0)
+    starts = check_int("starts", starts, minimum=1)
+    max_steps = check_int("max_steps", max_steps, minimum=1)
+    seed = check_int("seed", seed, minimum=0)
+    rtol = float(check_scalar("rtol", rtol, gt=0))
+    atol = float(check_scalar("atol", atol, gt=0))
+    fit_time = check_bool("fit_time", fit_time)
+    brightness_independent = check_bool("brightness_independent", brightness_independent)
+    verbose = check_bool("verbose", verbose)
+    check_callable("callback", callback)
+    water = jc.WaterParams() if water is None else water
+    optics = Optics() if optics is None else optics
+    bounds = Bounds() if bounds is None else bounds
     if not isinstance(water, jc.WaterParams):
         raise TypeError(f"water must be a jaxcaustics.WaterParams, got {type(water).__name__}")
     if not isinstance(optics, Optics):
@@ -243,18 +278,11 @@ def fit_drops(
     else:
         target = prepare_target(target, resolution)
     r = target.shape[0]
-    n = r if size is None else _check_count("size", size, 4)
-    schedule = default_schedule(r) if schedule is None else tuple(schedule)
-    for rk, sk in schedule:
-        _check_count("schedule resolution", rk, 4)
-        if not sk >= 0:
-            raise ValueError(f"schedule blur sigma must be >= 0, got {sk}")
-    if schedule[-1][0] != r:
-        raise ValueError(f"the last schedule stage must be the target resolution {r}, got {schedule[-1]}")
-    names = {"levenberg-marquardt", "gauss-newton", "bfgs"}
-    if isinstance(solver, str) and solver not in names:
-        raise ValueError(f"solver must be one of {sorted(names)} or an optimistix solver, got {solver!r}")
-    make_solver(solver, rtol, atol)  # checks the type
+    n = r if size is None else check_grid_size("size", size, minimum=4)
+    schedule = default_schedule(r) if schedule is None else check_schedule(schedule, r)
+    make_solver(solver, rtol, atol)  # checks the name or type
+    if isinstance(init, str) and init not in ("auto", "random"):
+        raise ValueError(f"init must be 'auto', 'random', a Drops or an (M, 4|5) array, got {init!r}")
     dtype = dtype or jnp.result_type(float)
     rng = np.random.default_rng(seed)
 
@@ -277,8 +305,9 @@ def fit_drops(
         bm = blur_matrix(rk, sigma, dtype)
         tol = 1.0 if last else 10.0
         slv = make_solver(solver, rtol * tol, atol * tol)
-        cfg = _Config(n, steps, rk, bool(brightness_independent), bounds, max_steps)
-        z, st, ks, hist, losses = jax.block_until_ready(_fit_stage(z, tk, bm, water, optics, slv, cfg))
+        cfg = _Config(n, steps, rk, bool(brightness_independent), max_steps)
+        z, st, ks, hist, losses = jax.block_until_ready(
+            _fit_stage(z, tk, bm, water, optics, bounds, slv, cfg))
         losses = np.asarray(losses)
         if not last:
             start_losses = np.where(np.isfinite(losses), losses, np.inf)
@@ -308,6 +337,13 @@ def _stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarr
     return b @ t @ b.T
 
 
+def _caustic_error(image, target) -> float:
+    """`jaxcaustics.metrics.caustic_error`, NaN for a flat target (undefined there)."""
+    if not np.any(np.asarray(target) != 1.0):
+        return float("nan")
+    return float(caustic_error(jnp.asarray(image), jnp.asarray(target)))
+
+
 def _result(theta, target, n, steps, water, optics, bi, result, history, stage_ends, iterations,
             started, start_losses, solver, dtype):
     r = target.shape[0]
@@ -321,7 +357,7 @@ def _result(theta, target, n, steps, water, optics, bi, result, history, stage_e
         drops = None
     return DropFit(
         drops=drops, theta=theta, loss=final, result=result, history=np.asarray(history),
-        stage_ends=stage_ends, ssim=ssim, psnr=psnr, caustic_error=caustic_error(image, target),
+        stage_ends=stage_ends, ssim=ssim, psnr=psnr, caustic_error=_caustic_error(image, target),
         iterations=iterations, wall_time=time.perf_counter() - started, image=image,
         target=target, start_losses=np.asarray(start_losses), solver=solver,
     )

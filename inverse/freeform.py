@@ -18,9 +18,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcaustics._checks import (
+    check_bool,
+    check_callable,
+    check_grid_size,
+    check_int,
+    check_scalar,
+)
+
 from .losses import loss as image_loss, ssim_psnr
 from .model import caustics
-from .optics import Optics
+from .config import Optics
 from .targets import load_target, prepare_target, resample
 
 
@@ -53,7 +61,6 @@ class HeightfieldFit:
 class _Config(eqx.Module):
     resolution: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
-    bound: float = eqx.field(static=True)
 
 
 def _slopes2(h):
@@ -66,13 +73,14 @@ def _slopes2(h):
 def _adam_stage(u, target, optics, hyper, config: _Config):
     """`iterations` Adam steps on `u` `(N, N)`: `(u, losses (iterations,))`.
 
-    `hyper = (learning_rate, smoothness)` are arrays (no recompiles when they change).
+    `hyper = (learning_rate, smoothness, height_bound)` are arrays (no recompiles when they
+    change).
     """
-    lr, smooth = hyper
+    lr, smooth, bound = hyper
     b1, b2, eps = 0.9, 0.999, 1e-8
 
     def total(u):
-        h = config.bound * jnp.tanh(u)
+        h = bound * jnp.tanh(u)
         img = caustics(h, optics, config.resolution)
         return image_loss(img, target) + smooth * _slopes2(h)
 
@@ -104,7 +112,7 @@ def fit_heightfield(
     resolution: int | None = None,
     sizes=None,
     iterations=200,
-    optics: Optics = Optics(),
+    optics: Optics | None = None,
     height_bound: float = 0.3,
     smoothness: float = 1e-4,
     learning_rate=None,
@@ -124,7 +132,8 @@ def fit_heightfield(
     - `sizes`: the water grids of the coarse-to-fine stages, ending at `resolution` (default
       `default_sizes`); each stage maps at its own grid size.
     - `iterations`: Adam steps per stage (an int, or one per stage; default 0.05 on the coarsest grid, down geometrically to 0.005).
-    - `optics`: `inverse.Optics`; `height_bound`: `|h| < b`, world units.
+    - `optics`: `inverse.Optics` (default `None`: `Optics()`); `height_bound`: `|h| < b`,
+      world units, finite and > 0 (an array leaf of the compiled stage: no recompiles).
     - `smoothness`: weight of `mean(|∇h|²)`; `learning_rate`: Adam's step on `u` (a float, or
       one per stage; default 0.05 on the coarsest grid, down geometrically to 0.005).
     - `init`: optional `(n, n)` starting heights (world units, `|h| < b`); default flat water
@@ -136,26 +145,38 @@ def fit_heightfield(
     **Returns:** a `HeightfieldFit`.
     """
     started = time.perf_counter()
+    check_callable("callback", callback)
+    verbose = check_bool("verbose", verbose)
+    time_stages = check_bool("time_stages", time_stages)
+    seed = check_int("seed", seed, minimum=0)
+    height_bound = float(check_scalar("height_bound", height_bound, gt=0))
+    smoothness = float(check_scalar("smoothness", smoothness, ge=0))
+    optics = Optics() if optics is None else optics
     if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
         target = load_target(target, resolution)
     else:
         target = prepare_target(target, resolution)
     r = target.shape[0]
-    sizes = default_sizes(r) if sizes is None else tuple(int(s) for s in sizes)
-    if not sizes or sizes[-1] != r or any(s < 4 for s in sizes):
+    if sizes is None:
+        sizes = default_sizes(r)
+    else:
+        if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__len__"):
+            raise TypeError(f"sizes must be a sequence of grid sizes, got {sizes!r}")
+        sizes = tuple(check_grid_size(f"sizes[{k}]", s, minimum=4) for k, s in enumerate(sizes))
+    if not sizes or sizes[-1] != r:
         raise ValueError(f"sizes must be grid sizes >= 4 ending at the resolution {r}, got {sizes}")
     its = (iterations,) * len(sizes) if np.ndim(iterations) == 0 else tuple(iterations)
-    if len(its) != len(sizes) or any(isinstance(i, bool) or int(i) != i or i < 1 for i in its):
-        raise ValueError(f"iterations must be an integer >= 1 or one per stage, got {iterations!r}")
-    if not (np.isfinite(height_bound) and height_bound > 0):
-        raise ValueError(f"height_bound must be finite and > 0, got {height_bound}")
-    if not (np.isfinite(smoothness) and smoothness >= 0):
-        raise ValueError(f"smoothness must be finite and >= 0, got {smoothness}")
+    if len(its) != len(sizes):
+        raise ValueError(f"iterations must be an integer >= 1 or one per stage ({len(sizes)}), "
+                         f"got {iterations!r}")
+    its = tuple(check_int("iterations", i, minimum=1) for i in its)
     if learning_rate is None:  # 0.05 on the coarsest grid down to 0.005 on the finest
         learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
     lrs = (learning_rate,) * len(sizes) if np.ndim(learning_rate) == 0 else tuple(learning_rate)
-    if len(lrs) != len(sizes) or not all(np.isfinite(a) and a > 0 for a in lrs):
-        raise ValueError(f"learning_rate must be finite and > 0 (or one per stage), got {learning_rate!r}")
+    if len(lrs) != len(sizes):
+        raise ValueError(f"learning_rate must be a number or one per stage ({len(sizes)}), "
+                         f"got {learning_rate!r}")
+    lrs = tuple(float(check_scalar("learning_rate", a, gt=0)) for a in lrs)
     if not isinstance(optics, Optics):
         raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
     dtype = dtype or jnp.result_type(float)
@@ -171,12 +192,12 @@ def fit_heightfield(
     histories, ends, per_it = [], [], []
     for k, (n, it, lr) in enumerate(zip(sizes, its, lrs)):
         t0 = time.perf_counter()
-        hyper = (jnp.asarray(lr, dtype), jnp.asarray(smoothness, dtype))
+        hyper = (jnp.asarray(lr, dtype), jnp.asarray(smoothness, dtype), jnp.asarray(b, dtype))
         if h.shape[0] != n:
             h = resample(h, n) if h.shape[0] > n else _upsample(h, n)
         u = jnp.asarray(np.arctanh(np.clip(h / b, -0.999, 0.999)), dtype)
         tk = jnp.asarray(resample(target, n), dtype)
-        cfg = _Config(n, int(it), b)
+        cfg = _Config(n, int(it))
         if time_stages:
             jax.block_until_ready(_adam_stage(u, tk, optics, hyper, cfg))
             t0 = time.perf_counter()

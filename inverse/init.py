@@ -68,7 +68,7 @@ def matched_drops(target: np.ndarray, templates: dict, n_drops: int, bounds, *,
         _, i, j, radius, amp = best
         # Shift from the template's centre pixel to (i, j) (half-pixel offsets for even R).
         x, z = -1 + (j - (r // 2) + c0 + 0.5) * pix, -1 + (i - (r // 2) + c0 + 0.5) * pix
-        lo, hi = bounds.strength
+        lo, hi = (float(v) for v in np.asarray(bounds.strength))
         s = float(np.clip(amp, 0.9 * lo, 0.9 * hi))
         rows.append((x, z, radius, s))
         mask = mask & ((xx - x) ** 2 + (zz - z) ** 2 > separation**2)
@@ -85,10 +85,11 @@ def jitter(theta: np.ndarray, count: int, bounds, rng: np.random.Generator, *,
         out[1:, :, :2] += rng.normal(0, center, (count - 1, m, 2))
         out[1:, :, 2] *= np.exp(rng.normal(0, radius, (count - 1, m)))
         out[1:, :, 3] *= np.exp(rng.normal(0, strength, (count - 1, m)))
-    out[..., :2] = np.clip(out[..., :2], -0.9 * bounds.center, 0.9 * bounds.center)
-    lo, hi = bounds.radius
+    c = float(bounds.center)
+    out[..., :2] = np.clip(out[..., :2], -0.9 * c, 0.9 * c)
+    lo, hi = (float(v) for v in np.asarray(bounds.radius))
     out[..., 2] = np.clip(out[..., 2], lo * 1.05, hi * 0.95)
-    lo, hi = bounds.strength
+    lo, hi = (float(v) for v in np.asarray(bounds.strength))
     out[..., 3] = np.clip(out[..., 3], 0.95 * lo, 0.95 * hi)
     return out
 
@@ -100,8 +101,8 @@ def random_drops(n_drops: int, bounds, rng: np.random.Generator, *, steps: int |
         [
             rng.uniform(-0.7, 0.7, m),
             rng.uniform(-0.7, 0.7, m),
-            np.full(m, np.sqrt(bounds.radius[0] * bounds.radius[1])),
-            rng.choice([-1.0, 1.0], m) * 0.25 * max(abs(b) for b in bounds.strength),
+            np.full(m, np.sqrt(float(bounds.radius[0]) * float(bounds.radius[1]))),
+            rng.choice([-1.0, 1.0], m) * 0.25 * float(np.max(np.abs(np.asarray(bounds.strength)))),
         ],
         axis=1,
     )

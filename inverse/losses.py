@@ -9,6 +9,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcaustics._checks import as_float_array, check_bool
+from jaxcaustics.metrics import caustic_error as caustic_error  # the library's one definition
+
 PSNR_CAP = 100.0
 """PSNR (dB) reported for an exact match (scikit-image returns inf)."""
 
@@ -19,13 +22,24 @@ def normalise(image: jnp.ndarray) -> jnp.ndarray:
     return image / jnp.where(m > 0, m, 1.0)
 
 
+def _same_shape(image, target):
+    image = as_float_array("image", image, finite=False)
+    target = as_float_array("target", target, finite=False)
+    if image.shape != target.shape:
+        raise ValueError(f"image and target must have the same shape (no broadcasting), got "
+                         f"{image.shape} and {target.shape}")
+    return image, target
+
+
 def residual(image, target, *, brightness_independent: bool = True) -> jnp.ndarray:
     """Pixel residual `(R²,)` scaled by `1/R` so that `sum(residual²) = mean((a − b)²)`.
 
     With `brightness_independent` it is `image/mean(image) − target/mean(target)` (Mitsuba 3's
-    caustic loss), otherwise `image − target`.
+    caustic loss), otherwise `image − target`. `image` and `target` must have the same shape
+    (no broadcasting), for example `(R, R)`.
     """
-    if brightness_independent:
+    image, target = _same_shape(image, target)
+    if check_bool("brightness_independent", brightness_independent):
         image, target = normalise(image), normalise(target)
     d = (image - target).ravel()
     return d / jnp.sqrt(jnp.asarray(d.size, d.dtype))
@@ -37,13 +51,6 @@ def loss(image, target, *, brightness_independent: bool = True) -> jnp.ndarray:
     return jnp.sum(r * r)
 
 
-def caustic_error(image, target) -> float:
-    """The design card's relative caustic error `‖a − b‖₂ / ‖b − 1‖₂`."""
-    a, b = np.asarray(image, np.float64), np.asarray(target, np.float64)
-    den = np.linalg.norm(b - 1)
-    return float(np.linalg.norm(a - b) / den) if den > 0 else float(np.linalg.norm(a - b))
-
-
 def ssim_psnr(image, target) -> tuple[float, float]:
     """SSIM and PSNR (dB, capped at `PSNR_CAP`) of `image` against `target` (scikit-image).
 
@@ -51,7 +58,10 @@ def ssim_psnr(image, target) -> tuple[float, float]:
     """
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+    image, target = _same_shape(image, target)
     a, b = np.asarray(image, np.float64), np.asarray(target, np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"image and target must be 2-D (R, R), got shape {a.shape}")
     data_range = max(float(b.max() - b.min()), 1e-6)
     win = min(7, a.shape[0] - (1 - a.shape[0] % 2))
     ssim = float(structural_similarity(b, a, data_range=data_range, win_size=max(win, 3)))

@@ -12,13 +12,27 @@ import jax
 import jax.numpy as jnp
 
 import jaxcaustics as jc
-from jaxcaustics.water import Drops, WaterState, drop_profile
+from jaxcaustics._checks import as_float_array, check_grid_size, check_int
+from jaxcaustics.water import Drops, WaterState, _check_params, drop_profile
 
-from .optics import Optics
+from .config import Optics
 
 
-def drop_heights(theta, n: int, steps: int, water: jc.WaterParams) -> jnp.ndarray:
-    """Water heights `(n, n)` (world units) after `steps` updates, drops `θ` `(M, 4|5)`."""
+def _check_theta(theta):
+    theta = as_float_array("theta", theta, ndim=2, finite=False)
+    if theta.shape[1] not in (4, 5):
+        raise ValueError(f"theta must have shape (M, 4) or (M, 5), got {theta.shape}")
+    return theta
+
+
+def drop_heights(theta, n: int, steps: int, water: jc.WaterParams | None = None) -> jnp.ndarray:
+    """Water heights `(n, n)` (world units) after `steps` updates, drops `θ` `(M, 4|5)`.
+
+    `n` (grid size) and `steps` are static integers; `water` defaults to `WaterParams()`."""
+    theta = _check_theta(theta)
+    n = check_grid_size("n", n)
+    steps = check_int("steps", steps, minimum=0)
+    water = _check_params(water)
     dtype = theta.dtype
     if theta.shape[0] == 0:
         return jnp.zeros((n, n), dtype)
@@ -43,6 +57,9 @@ def drop_heights(theta, n: int, steps: int, water: jc.WaterParams) -> jnp.ndarra
 
 def caustics(height, optics: Optics, resolution: int, samples: int | None = None) -> jnp.ndarray:
     """Floor caustics `(R, R)` of `height` under `optics` (relative irradiance)."""
+    if not isinstance(optics, Optics):
+        raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
+    height = as_float_array("height", height, ndim=2, finite=False)
     dtype = height.dtype
     return jc.floor_caustics(
         height,
@@ -56,5 +73,6 @@ def caustics(height, optics: Optics, resolution: int, samples: int | None = None
 
 
 def render_drops(theta, n: int, steps: int, water, optics: Optics, resolution: int):
-    """Floor caustics `(R, R)` of drops `θ` `(M, 4|5)` after `steps` updates on `(n, n)` water."""
+    """Floor caustics `(R, R)` of drops `θ` `(M, 4|5)` after `steps` updates on `(n, n)` water
+    (`water` may be `None`: the paper's `WaterParams()`)."""
     return caustics(drop_heights(theta, n, steps, water), optics, resolution)

@@ -18,37 +18,71 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcaustics._checks import as_float_array, check_int, concrete
+
 
 class Bounds(eqx.Module):
-    """Physical ranges of the fitted drop parameters (world units; static floats).
+    """Physical ranges of the fitted drop parameters (world units), as array leaves.
 
-    Defaults: centres within `±0.95`, radius in `[0.03, 0.3]`, strength in `[-0.1, 0.1]`.
+    - `center`: scalar `c ∈ (0, 1]`: centres satisfy `|x|, |z| < c`. Default 0.95.
+    - `radius`: `(2,)` `(lo, hi)`, `0 < lo < hi`. Default `(0.03, 0.3)`.
+    - `strength`: `(2,)` `(lo, hi)`, `lo < hi`, finite (negative: a dent). Default
+      `(-0.1, 0.1)`.
+
+    Array leaves: new bounds do not recompile a fit stage, and `constrain` is differentiable
+    in them. Concrete values are checked (finite, ordered) on construction.
     """
 
-    center: float = eqx.field(static=True, default=0.95)
-    radius: tuple[float, float] = eqx.field(static=True, default=(0.03, 0.3))
-    strength: tuple[float, float] = eqx.field(static=True, default=(-0.1, 0.1))
+    center: jnp.ndarray
+    radius: jnp.ndarray
+    strength: jnp.ndarray
+
+    def __init__(self, center=0.95, radius=(0.03, 0.3), strength=(-0.1, 0.1)):
+        dtype = jnp.result_type(float)
+        self.center = as_float_array("bounds.center", center, shape=(), dtype=dtype)
+        self.radius = as_float_array("bounds.radius", radius, shape=(2,), dtype=dtype)
+        self.strength = as_float_array("bounds.strength", strength, shape=(2,), dtype=dtype)
 
     def __check_init__(self):
-        if not 0 < self.center <= 1:
-            raise ValueError(f"bounds.center must lie in (0, 1], got {self.center}")
-        lo, hi = self.radius
-        if not 0 < lo < hi:
-            raise ValueError(f"bounds.radius must be (lo, hi) with 0 < lo < hi, got {self.radius}")
-        lo, hi = self.strength
-        if not lo < hi:
-            raise ValueError(f"bounds.strength must be (lo, hi) with lo < hi, got {self.strength}")
+        c = concrete(self.center)
+        if c is not None and not 0 < c <= 1:
+            raise ValueError(f"bounds.center must lie in (0, 1], got {c}")
+        r = concrete(self.radius)
+        if r is not None and not 0 < r[0] < r[1]:
+            raise ValueError(f"bounds.radius must be (lo, hi) with 0 < lo < hi, got {tuple(r)}")
+        t = concrete(self.strength)
+        if t is not None and not t[0] < t[1]:
+            raise ValueError(f"bounds.strength must be (lo, hi) with lo < hi, got {tuple(t)}")
 
 
 def _logit(p):
     return jnp.log(p) - jnp.log1p(-p)
 
 
+def _check_z(name, z):
+    z = as_float_array(name, z, ndim=2, finite=False)
+    if z.shape[1] not in (4, 5):
+        raise ValueError(f"{name} must have shape (M, 4) or (M, 5), got {z.shape}")
+    return z
+
+
+def _check_bounds(bounds):
+    if not isinstance(bounds, Bounds):
+        raise TypeError(f"bounds must be an inverse.Bounds, got {type(bounds).__name__}")
+    return bounds
+
+
 def constrain(z: jnp.ndarray, bounds: Bounds, steps: int) -> jnp.ndarray:
-    """Unconstrained `(M, 4|5)` → physical `θ` `(M, 4|5)` (see the module docstring)."""
+    """Unconstrained `(M, 4|5)` → physical `θ` `(M, 4|5)` (see the module docstring).
+
+    `steps` (static integer >= 0) bounds the fall time: `fall_time ∈ (0, steps − 1)`.
+    Differentiable in `z` and in the `bounds` leaves."""
+    z = _check_z("z", z)
+    bounds = _check_bounds(bounds)
+    steps = check_int("steps", steps, minimum=0)
     c = bounds.center * jnp.tanh(z[:, :2])
-    rlo, rhi = bounds.radius
-    slo, shi = bounds.strength
+    rlo, rhi = bounds.radius[0], bounds.radius[1]
+    slo, shi = bounds.strength[0], bounds.strength[1]
     r = rlo + (rhi - rlo) * jax.nn.sigmoid(z[:, 2])
     s = slo + (shi - slo) * jax.nn.sigmoid(z[:, 3])
     cols = [c, r[:, None], s[:, None]]
@@ -58,16 +92,21 @@ def constrain(z: jnp.ndarray, bounds: Bounds, steps: int) -> jnp.ndarray:
 
 
 def unconstrain(theta, bounds: Bounds, steps: int, margin: float = 1e-3) -> jnp.ndarray:
-    """Physical `θ` `(M, 4|5)` → unconstrained `z`; values are clipped just inside the bounds."""
-    theta = jnp.asarray(theta)
+    """Physical `θ` `(M, 4|5)` → unconstrained `z`; values are clipped just inside the bounds
+    (`margin` of each range, a float in `(0, 0.5)`)."""
+    theta = _check_z("theta", theta)
+    bounds = _check_bounds(bounds)
+    steps = check_int("steps", steps, minimum=0)
+    if not 0 < margin < 0.5:
+        raise ValueError(f"margin must lie in (0, 0.5), got {margin}")
     eps = margin
 
     def unit(v, lo, hi):
         return jnp.clip((v - lo) / (hi - lo), eps, 1 - eps)
 
     c = jnp.arctanh(jnp.clip(theta[:, :2] / bounds.center, -1 + eps, 1 - eps))
-    r = _logit(unit(theta[:, 2], *bounds.radius))
-    s = _logit(unit(theta[:, 3], *bounds.strength))
+    r = _logit(unit(theta[:, 2], bounds.radius[0], bounds.radius[1]))
+    s = _logit(unit(theta[:, 3], bounds.strength[0], bounds.strength[1]))
     cols = [c, r[:, None], s[:, None]]
     if theta.shape[1] == 5:
         cols.append(_logit(unit(theta[:, 4], 0.0, max(steps - 1, 1)))[:, None])
@@ -76,17 +115,17 @@ def unconstrain(theta, bounds: Bounds, steps: int, margin: float = 1e-3) -> jnp.
 
 def check_theta(name: str, theta, bounds: Bounds, steps: int) -> np.ndarray:
     """Validate a concrete physical `θ` (`(M, 4|5)`, finite, inside the bounds)."""
-    t = np.asarray(theta, dtype=np.float64)
+    t = np.asarray(as_float_array(name, theta, finite=False), dtype=np.float64)
     if t.ndim != 2 or t.shape[1] not in (4, 5):
         raise ValueError(f"{name} must have shape (M, 4) or (M, 5), got {t.shape}")
     if not np.all(np.isfinite(t)):
         raise ValueError(f"{name} must be finite")
     if np.any(np.abs(t[:, :2]) >= 1):
         raise ValueError(f"{name}: drop centres must lie inside the pool (|x|, |z| < 1)")
-    lo, hi = bounds.radius
+    lo, hi = (float(v) for v in np.asarray(bounds.radius))
     if np.any(t[:, 2] < lo) or np.any(t[:, 2] > hi):
         raise ValueError(f"{name}: radii must lie in bounds.radius = [{lo}, {hi}], got {t[:, 2]}")
-    lo, hi = bounds.strength
+    lo, hi = (float(v) for v in np.asarray(bounds.strength))
     if np.any(t[:, 3] < lo) or np.any(t[:, 3] > hi):
         raise ValueError(f"{name}: strengths must lie in bounds.strength = [{lo}, {hi}], got {t[:, 3]}")
     return t

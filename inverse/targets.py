@@ -11,8 +11,9 @@ import os
 import numpy as np
 
 import jaxcaustics as jc
+from jaxcaustics._checks import check_grid_size, check_int, check_scalar
 
-from .optics import Optics
+from .config import Optics
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 """Rec. 709 luminance weights of linear `(r, g, b)`."""
@@ -86,9 +87,7 @@ def load_target(path, resolution: int | None = None) -> np.ndarray:
 
 
 def _check_resolution(resolution) -> int:
-    if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 4:
-        raise ValueError(f"resolution must be an integer >= 4, got {resolution!r}")
-    return int(resolution)
+    return check_grid_size("resolution", resolution, minimum=4)
 
 
 def synthetic_target(
@@ -96,15 +95,16 @@ def synthetic_target(
     n: int,
     steps: int,
     *,
-    water: jc.WaterParams = jc.WaterParams(),
-    optics: Optics = Optics(),
+    water: jc.WaterParams | None = None,
+    optics: Optics | None = None,
     resolution: int | None = None,
     dtype=None,
 ) -> np.ndarray:
     """The caustic that known drops throw: `floor_caustics(simulate(rest_state(n), …).height)`.
 
     **Arguments:** `drops`, a `jaxcaustics.Drops` schedule (world units) or a `(M, 4)` array
-    of rows `(x, z, radius, strength)`; `n` water grid; `steps` updates; `resolution` R.
+    of rows `(x, z, radius, strength)`; `n` water grid; `steps` updates; `resolution` R;
+    `water` default `WaterParams()`, `optics` default `Optics()` (built at call time).
 
     **Returns:** `(R, R)` relative irradiance (not renormalised).
     """
@@ -112,6 +112,12 @@ def synthetic_target(
 
     from .model import caustics
 
+    n = check_grid_size("n", n)
+    steps = check_int("steps", steps, minimum=0)
+    resolution = n if resolution is None else _check_resolution(resolution)
+    optics = Optics() if optics is None else optics
+    if not isinstance(optics, Optics):
+        raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
     if not isinstance(drops, jc.Drops):
         t = np.asarray(drops, dtype=np.float64)
         if t.ndim != 2 or t.shape[1] != 4:
@@ -120,18 +126,19 @@ def synthetic_target(
     dtype = dtype or jnp.result_type(float)
     state = jc.rest_state(n, dtype)
     h = jc.simulate(state, water, steps, drops=drops).height
-    return np.asarray(caustics(h, optics, resolution or n))
+    return np.asarray(caustics(h, optics, resolution))
 
 
 def logo_target(resolution: int = 128, *, background: float = 0.3) -> np.ndarray:
     """A logo-like target: a ring and a bar (scikit-image drawing), `(R, R)`, mean 1.
 
     Drawn at 4× and box-averaged (anti-aliased), on a `background` floor level so that the
-    water only has to redistribute part of the light.
+    water only has to redistribute part of the light. `background` is a level in `[0, 1]`.
     """
     from skimage.draw import disk, rectangle
 
     r = _check_resolution(resolution)
+    background = float(check_scalar("background", background, ge=0, le=1))
     big = 4 * r
     img = np.zeros((big, big))
     c = big / 2

@@ -8,17 +8,20 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._checks import check_grid_size
+
 POOL_HALF_SIZE = 1.0
 """Half the side of the pool square, world units."""
 
 
 def spacing(n: int) -> float:
-    """Grid spacing `2/N` of an `(N, N)` field over the pool, world units."""
-    return 2.0 * POOL_HALF_SIZE / n
+    """Grid spacing `2/N` of an `(N, N)` field over the pool, world units (`n` an integer)."""
+    return 2.0 * POOL_HALF_SIZE / check_grid_size("n", n, minimum=1)
 
 
 def cell_centers(n: int, dtype=jnp.float32) -> jnp.ndarray:
-    """Cell-centre coordinates, shape `(N,)`: `-1 + (k + 0.5)·2/N`."""
+    """Cell-centre coordinates, shape `(N,)`: `-1 + (k + 0.5)·2/N`, world units."""
+    n = check_grid_size("n", n, minimum=1)
     return -POOL_HALF_SIZE + (jnp.arange(n, dtype=dtype) + 0.5) * spacing(n)
 
 

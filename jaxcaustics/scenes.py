@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._checks import check_int
 from .water import Drops
 
 
@@ -14,8 +15,10 @@ def default_drops(count: int = 3, seed: int | None = None, steps: int = 200) -> 
     and 45 (more drops cycle through random places); with a seed they are placed at random
     inside the pool and fall during the first quarter of the run.
     """
-    if count < 0:
-        raise ValueError(f"count must be >= 0, got {count}")
+    count = check_int("count", count, minimum=0)
+    steps = check_int("steps", steps, minimum=1)
+    if seed is not None:
+        seed = check_int("seed", seed, minimum=0)
     fixed = np.array([[-0.35, -0.2], [0.3, 0.25], [0.05, -0.45]])
     rng = np.random.default_rng(seed if seed is not None else 12345)
     centers = rng.uniform(-0.7, 0.7, size=(count, 2))

@@ -35,7 +35,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
-from ._checks import check_choice, check_finite, check_positive, concrete
+from ._checks import (
+    MAX_FIELD_MAGNITUDE,
+    as_float_array,
+    check_choice,
+    check_finite,
+    check_grid_size,
+    check_int,
+    check_scalar,
+    check_square_field,
+    concrete,
+    is_traced,
+)
 
 Boundary = Literal["reflect", "periodic"]
 BOUNDARIES = ("reflect", "periodic")
@@ -66,8 +77,9 @@ class WaterParams(eqx.Module):
 
     def __init__(self, coupling=0.5, attenuation=0.995, boundary: Boundary = "reflect"):
         check_choice("boundary", boundary, BOUNDARIES)
-        self.coupling = jnp.asarray(coupling, dtype=jnp.result_type(float))
-        self.attenuation = jnp.asarray(attenuation, dtype=jnp.result_type(float))
+        dtype = jnp.result_type(float)
+        self.coupling = as_float_array("coupling", coupling, shape=(), dtype=dtype)
+        self.attenuation = as_float_array("attenuation", attenuation, shape=(), dtype=dtype)
         self.boundary = boundary
         check_stable(self.coupling, self.attenuation)
 
@@ -85,31 +97,42 @@ class WaterParams(eqx.Module):
 
         **Arguments:**
 
-        - `n`: grid size; `dx = 2/n` world units.
-        - `wave_speed`: `c`, world units per second.
-        - `time_step`: `dt`, seconds; default the paper's Courant number, `c·dt/dx = 1/√2`.
-        - `damping_rate`: `γ`, 1/s; the velocity decays as `exp(−γ t)`.
+        - `n`: grid size (static integer >= 2); `dx = 2/n` world units.
+        - `wave_speed`: `c > 0`, world units per second (scalar; may be traced).
+        - `time_step`: `dt > 0`, seconds; default the paper's Courant number, `c·dt/dx = 1/√2`.
+        - `damping_rate`: `γ >= 0`, 1/s, any finite value; the velocity decays as `exp(−γ t)`.
 
         **Returns:** `WaterParams(k = (c·dt/dx)²/√λ, λ = exp(−γ·dt))` (`k = (c·dt/dx)²` without
         damping; the `1/√λ` splits the damping symmetrically about the force, which keeps the
         scheme second order in `dt`, measured in the tests). The same physical
         simulation then runs at any resolution (with `n`-times more steps per unit time).
+
+        Traceable (`jax.grad` through `wave_speed`, `time_step`, `damping_rate`): no Python
+        branches on values. For very strong damping the per-step decay `γ·dt` is capped at
+        `MAX_DECAY_EXPONENT` (40 in float32, 300 in float64: `λ ≥ e⁻⁴⁰ ≈ 4·10⁻¹⁸`), so that
+        `k` stays finite (`k·λ = (c·dt/dx)²·√λ` is what the update applies); there the water is
+        overdamped either way — the velocity is gone after one step.
         """
-        if int(n) < 2:
-            raise ValueError(f"n must be >= 2, got {n}")
-        check_positive("wave_speed", wave_speed)
-        dx = grid.spacing(int(n))
+        n = check_grid_size("n", n)
+        dtype = jnp.result_type(float)
+        c = check_scalar("wave_speed", wave_speed, gt=0, dtype=dtype)
+        dx = grid.spacing(n)
         if time_step is None:
-            time_step = dx / (wave_speed * math.sqrt(2.0))
-        check_positive("time_step", time_step)
-        if damping_rate < 0 or not math.isfinite(damping_rate):
-            raise ValueError(f"damping_rate must be finite and >= 0, got {damping_rate}")
-        attenuation = math.exp(-damping_rate * time_step)
+            dt = dx / (c * math.sqrt(2.0))
+        else:
+            dt = check_scalar("time_step", time_step, gt=0, dtype=dtype)
+        gamma = check_scalar("damping_rate", damping_rate, ge=0, dtype=dtype)
+        a = jnp.minimum(gamma * dt, MAX_DECAY_EXPONENT[jnp.dtype(dtype).itemsize])
+        attenuation = jnp.exp(-a)
         # v ← λ(v + k'·L h) with k' = k/√λ is v ← √λ(√λ·v + k·L h): half the damping on each
         # side of the force (Strang splitting), second order in dt also when γ > 0 (with k' = k
         # it is first order). Stable whenever k ≤ 1/2, since (1 + λ)/(4λ) ≥ 1/(2√λ).
-        coupling = (wave_speed * time_step / dx) ** 2 / math.sqrt(attenuation)
+        coupling = (c * dt / dx) ** 2 * jnp.exp(0.5 * a)
         return cls(coupling, attenuation, boundary)
+
+
+MAX_DECAY_EXPONENT = {4: 40.0, 8: 300.0}
+"""Cap on `γ·dt` in `WaterParams.from_physical`, by float width in bytes (see there)."""
 
 
 def check_stable(coupling, attenuation) -> None:
@@ -143,6 +166,13 @@ class WaterState(eqx.Module):
     height: jnp.ndarray
     velocity: jnp.ndarray
 
+    def __init__(self, height, velocity):
+        # Integer (or boolean) fields are converted to float explicitly: in their own dtype the
+        # update would round every velocity to 0 and freeze the water.
+        h = as_float_array("height", height, finite=False)
+        self.height = h
+        self.velocity = as_float_array("velocity", velocity, finite=False, dtype=h.dtype)
+
     def __check_init__(self):
         if np.shape(self.height) != np.shape(self.velocity):
             raise ValueError(
@@ -151,26 +181,41 @@ class WaterState(eqx.Module):
             )
 
 
+def _float_dtype(name, dtype):
+    try:
+        d = jnp.dtype(dtype)
+    except TypeError:
+        raise TypeError(f"{name} must be a floating dtype, got {dtype!r}") from None
+    if not jnp.issubdtype(d, jnp.floating):
+        raise TypeError(f"{name} must be a floating dtype, got {d}")
+    return d
+
+
 def rest_state(n: int, dtype=jnp.float32) -> WaterState:
-    """Flat water at rest on an `(n, n)` grid."""
-    if int(n) < 2:
-        raise ValueError(f"n must be >= 2, got {n}")
-    z = jnp.zeros((int(n), int(n)), dtype)
+    """Flat water at rest on an `(n, n)` grid (`n` an integer in `[2, MAX_GRID_SIZE]`)."""
+    n = check_grid_size("n", n)
+    z = jnp.zeros((n, n), _float_dtype("dtype", dtype))
     return WaterState(z, z)
 
 
 def check_state(state: WaterState, name: str = "state") -> None:
-    """Shapes and finiteness of a water state (before any work)."""
-    from ._checks import check_square_field
+    """Type, shapes, finiteness and magnitude (`<= MAX_FIELD_MAGNITUDE`) of a water state."""
+    if not isinstance(state, WaterState):
+        raise TypeError(f"{name} must be a WaterState, got {type(state).__name__}")
+    for field in ("height", "velocity"):
+        x = getattr(state, field)
+        check_square_field(f"{name}.{field}", x)
+        as_float_array(f"{name}.{field}", x, max_abs=MAX_FIELD_MAGNITUDE)
 
-    check_square_field(f"{name}.height", state.height)
-    check_square_field(f"{name}.velocity", state.velocity)
 
-
-def _check_params(params: WaterParams) -> None:
+def _check_params(params) -> WaterParams:
+    """`params`, or the paper's `WaterParams()` for `None` (built at call time)."""
+    if params is None:
+        return WaterParams()
     if not isinstance(params, WaterParams):
         raise TypeError(f"params must be a WaterParams, got {type(params).__name__}")
     check_stable(params.coupling, params.attenuation)
+    return params
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,7 +223,15 @@ def _check_params(params: WaterParams) -> None:
 
 
 def laplacian(h: jnp.ndarray, boundary: Boundary = "reflect") -> jnp.ndarray:
-    """5-point `sum4(h) − 4h`, shape `(N, N)`; reflecting edges clamp (replicate the edge)."""
+    """5-point `sum4(h) − 4h`, shape `(N, N)`; reflecting edges clamp (replicate the edge).
+
+    `boundary` is `"reflect"` or `"periodic"` (anything else raises `ValueError`)."""
+    check_choice("boundary", boundary, BOUNDARIES)
+    h = as_float_array("h", h, ndim=2, finite=False)
+    return _laplacian(h, boundary)
+
+
+def _laplacian(h, boundary):
     if boundary == "periodic":
         return (
             jnp.roll(h, 1, 0) + jnp.roll(h, -1, 0) + jnp.roll(h, 1, 1) + jnp.roll(h, -1, 1) - 4 * h
@@ -188,7 +241,7 @@ def laplacian(h: jnp.ndarray, boundary: Boundary = "reflect") -> jnp.ndarray:
 
 
 def _step(h, v, k, lam, boundary):
-    v = lam * (v + k * laplacian(h, boundary))
+    v = lam * (v + k * _laplacian(h, boundary))
     return h + v, v
 
 
@@ -203,15 +256,16 @@ def _step_jit(state: WaterState, params: WaterParams) -> WaterState:
     return WaterState(h, v)
 
 
-def step(state: WaterState, params: WaterParams = WaterParams()) -> WaterState:
+def step(state: WaterState, params: WaterParams | None = None) -> WaterState:
     """One update of the water (the paper's scheme for default `params`).
 
-    **Arguments:** `state` with `(N, N)` fields; `params` (`WaterParams`).
+    **Arguments:** `state` with `(N, N)` fields; `params` (`WaterParams`, default `None`: the
+    paper's `WaterParams()`).
 
     **Returns:** the next `WaterState`.
     """
     check_state(state)
-    _check_params(params)
+    params = _check_params(params)
     return _step_jit(state, params)
 
 
@@ -222,11 +276,16 @@ def step(state: WaterState, params: WaterParams = WaterParams()) -> WaterState:
 def drop_profile(n: int, center, radius, strength, dtype=jnp.float32) -> jnp.ndarray:
     """The paper's droplet `s/2·(1 − cos(π·max(0, 1 − dist/r)))` sampled on the `(n, n)` grid.
 
-    `center` is `(x, z)` in world units, `radius` world units, `strength` world units of height
-    at the centre. Smooth in all three (finite gradients also when `dist = 0`).
+    `center` is `(x, z)` in world units, `(2,)` (a tuple of traced scalars is fine), `radius`
+    (scalar) world units, `strength` (scalar) world units of height at the centre. Smooth in
+    all three (finite gradients also when `dist = 0`). **Returns:** `(n, n)` heights.
     """
+    n = check_grid_size("n", n)
+    dtype = _float_dtype("dtype", dtype)
+    center = as_float_array("center", center, shape=(2,), dtype=dtype)
+    radius = as_float_array("radius", radius, shape=(), dtype=dtype)
+    strength = as_float_array("strength", strength, shape=(), dtype=dtype)
     x, z = grid.mesh(n, dtype)
-    center = jnp.asarray(center, dtype)
     d2 = (x - center[0]) ** 2 + (z - center[1]) ** 2
     # s/2·(1 − cos(π(1 − d/r))) = s/2·(1 + cos(π d/r)) for d < r. `cos(√y)`, y = (π d/r)², is
     # smooth in d²: near y = 0 use its Taylor series (double `where`), so first *and* second
@@ -244,17 +303,16 @@ def add_drop(state: WaterState, center, radius, strength) -> WaterState:
     **Arguments:**
 
     - `center`: `(2,)`, droplet centre `(x, z)`, world units.
-    - `radius`: scalar > 0, world units.
+    - `radius`: scalar > 0, world units (`(2,)` `center`: a tuple of traced scalars is fine).
     - `strength`: scalar, peak height added (world units; negative makes a dent).
 
     **Returns:** the new `WaterState` (velocity unchanged).
     """
     check_state(state)
-    if np.shape(center) != (2,):
-        raise ValueError(f"center must have shape (2,) = (x, z), got {np.shape(center)}")
-    check_finite("center", center)
-    check_positive("radius", radius)
-    check_finite("strength", strength)
+    dtype = state.height.dtype
+    center = as_float_array("center", center, shape=(2,), dtype=dtype)
+    radius = check_scalar("radius", radius, gt=0, dtype=dtype)
+    strength = check_scalar("strength", strength, dtype=dtype)
     n = state.height.shape[0]
     bump = drop_profile(n, center, radius, strength, state.height.dtype)
     return WaterState(state.height + bump, state.velocity)
@@ -276,32 +334,55 @@ class Drops(eqx.Module):
     step: jnp.ndarray
 
     def __init__(self, center, radius, strength, step=None):
-        center = jnp.asarray(center, dtype=jnp.result_type(float))
+        center = as_float_array("drops.center", center, dtype=jnp.result_type(float))
         if center.ndim == 1:
             center = center[None]
         if center.ndim != 2 or center.shape[1] != 2:
-            raise ValueError(f"center must have shape (M, 2), got {center.shape}")
+            raise ValueError(f"drops.center must have shape (M, 2), got {center.shape}")
         m = center.shape[0]
-        radius = jnp.broadcast_to(jnp.asarray(radius, dtype=center.dtype), (m,))
-        strength = jnp.broadcast_to(jnp.asarray(strength, dtype=center.dtype), (m,))
-        step = jnp.zeros((m,), jnp.int32) if step is None else jnp.asarray(step)
-        step = jnp.broadcast_to(step, (m,))
+
+        def per_drop(name, x, dtype=center.dtype):
+            x = as_float_array(name, x, dtype=dtype) if dtype is not None else x
+            if x.shape not in ((), (m,)):
+                raise ValueError(f"{name} must be a scalar or have shape ({m},) (one per drop, "
+                                 f"as drops.center {center.shape}), got shape {x.shape}")
+            return jnp.broadcast_to(x, (m,))
+
+        radius = per_drop("drops.radius", radius)
+        strength = per_drop("drops.strength", strength)
+        if step is None:
+            step = jnp.zeros((m,), jnp.int32)
+        else:
+            if isinstance(step, (str, bytes)) or (not hasattr(step, "dtype") and not is_traced(step)
+                                                  and np.asarray(step).dtype.kind not in "iu"):
+                raise TypeError(f"drops.step must be integers, got {step!r}")
+            step = jnp.asarray(step)
+            if not jnp.issubdtype(step.dtype, jnp.integer):
+                raise TypeError(f"drops.step must be integers, got dtype {step.dtype}")
+            step = per_drop("drops.step", step, dtype=None)
         self.center, self.radius, self.strength, self.step = center, radius, strength, step
 
     def __check_init__(self):
-        check_finite("drops.center", self.center)
-        check_positive("drops.radius", self.radius)
-        check_finite("drops.strength", self.strength)
+        for name, x in (("drops.center", self.center), ("drops.strength", self.strength)):
+            as_float_array(name, x)
+        check_positive_values("drops.radius", self.radius)
         s = concrete(self.step)
-        if s is not None:
-            if not np.issubdtype(s.dtype, np.integer):
-                raise TypeError(f"drops.step must be integers, got dtype {s.dtype}")
-            if np.any(s < 0):
-                raise ValueError(f"drops.step must be >= 0, got {s}")
+        if s is not None and np.any(s < 0):
+            raise ValueError(f"drops.step must be >= 0, got {s}")
 
     @property
     def count(self) -> int:
         return self.center.shape[0]
+
+
+def check_positive_values(name, x) -> None:
+    """Raise unless a concrete `x` is finite and `> 0` everywhere."""
+    c = concrete(x)
+    if c is not None:
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"{name} must be finite, got {c}")
+        if np.any(c <= 0):
+            raise ValueError(f"{name} must be > 0, got {c}")
 
 
 def _drops_at(n, drops: Drops, t, dtype):
@@ -461,17 +542,27 @@ def _simulate(state, params, drops, start, steps: int, save_every: int | None):
 _simulate_jit = jax.jit(_simulate, static_argnames=("steps", "save_every"))
 
 
-def _is_count(x, minimum: int) -> bool:
-    """`x` is an integer (or integral number) `>= minimum`; `False` for anything else (None, str)."""
-    try:
-        return not isinstance(x, bool) and int(x) == x and x >= minimum
-    except (TypeError, ValueError, OverflowError):
-        return False
+def _check_start(start):
+    """`start` as an int32 scalar array; integer scalars only (also traced ones)."""
+    if isinstance(start, (bool, np.bool_)) or start is None or isinstance(start, (str, bytes)):
+        raise TypeError(f"start must be a scalar integer >= 0, got {start!r}")
+    if not hasattr(start, "dtype"):
+        if not isinstance(start, (int, np.integer)):
+            raise TypeError(f"start must be a scalar integer >= 0, got {start!r}")
+        start = np.asarray(start)
+    if not jnp.issubdtype(start.dtype, jnp.integer):
+        raise TypeError(f"start must be a scalar integer >= 0, got dtype {start.dtype}")
+    if np.ndim(start) != 0:
+        raise ValueError(f"start must be a scalar integer >= 0, got shape {np.shape(start)}")
+    c = concrete(start)
+    if c is not None and c < 0:
+        raise ValueError(f"start must be a scalar integer >= 0, got {int(c)}")
+    return jnp.asarray(start, jnp.int32)
 
 
 def simulate(
     state: WaterState,
-    params: WaterParams = WaterParams(),
+    params: WaterParams | None = None,
     steps: int = 1,
     *,
     drops: Drops | None = None,
@@ -483,7 +574,8 @@ def simulate(
     **Arguments:**
 
     - `state`: initial `WaterState`, `(N, N)` fields.
-    - `params`: `WaterParams` (array leaves: no recompiles when they change).
+    - `params`: `WaterParams` (array leaves: no recompiles when they change); default `None`,
+      the paper's `WaterParams()`.
     - `steps`: number of updates (static).
     - `drops`: optional `Drops` schedule; drop `m` is added before update `drops.step[m]`.
     - `save_every`: optional static `k`; also return the height after every `k` updates.
@@ -497,18 +589,18 @@ def simulate(
     at 256² need ~100 MB.
     """
     check_state(state)
-    _check_params(params)
-    if not _is_count(steps, 0):
-        raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
-    if save_every is not None and not _is_count(save_every, 1):
-        raise ValueError(f"save_every must be an integer >= 1, got {save_every!r}")
+    params = _check_params(params)
+    steps = check_int("steps", steps, minimum=0, maximum=MAX_STEPS)
+    if save_every is not None:
+        save_every = check_int("save_every", save_every, minimum=1)
     if drops is not None and not isinstance(drops, Drops):
         raise TypeError(f"drops must be a Drops schedule, got {type(drops).__name__}")
-    start_c = concrete(start)
-    if start_c is not None and (start_c.ndim != 0 or start_c < 0):
-        raise ValueError(f"start must be a scalar integer >= 0, got {start!r}")
-    start = jnp.asarray(start, jnp.int32)
-    return _simulate_jit(state, params, drops, start, int(steps), save_every)
+    start = _check_start(start)
+    return _simulate_jit(state, params, drops, start, steps, save_every)
+
+
+MAX_STEPS = 2**31 - 1
+"""Largest `steps` of one `simulate` call (step indices are int32)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -526,7 +618,7 @@ def _edge_products(a, b, boundary):
     return jnp.sum(da0 * db0) + jnp.sum(da1 * db1)
 
 
-def energy(state: WaterState, params: WaterParams = WaterParams()) -> jnp.ndarray:
+def energy(state: WaterState, params: WaterParams | None = None) -> jnp.ndarray:
     """Discrete wave energy, kinetic + potential, summed over the grid (scalar).
 
     `E = ½ Σ v² + ½ k Σ_edges ∇h · ∇h_prev` with `h_prev = h − v` the height before the last
@@ -535,6 +627,7 @@ def energy(state: WaterState, params: WaterParams = WaterParams()) -> jnp.ndarra
     `λ < 1` it decays (each step removes `(1 − λ)` of the velocity).
     """
     check_state(state)
+    params = _check_params(params)
     h, v = state.height, state.velocity
     k = params.coupling.astype(h.dtype)
     return 0.5 * jnp.sum(v * v) + 0.5 * k * _edge_products(h, h - v, params.boundary)
