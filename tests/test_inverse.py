@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 import inverse as inv
 import jaxcaustics as jc
+from helpers import check_grads64
 from inverse.bench import recovery
 from inverse.model import render_drops
 
@@ -73,7 +73,7 @@ def test_loss_gradient_through_simulate_and_caustics():
         return inv.loss(img, target)
 
     theta = jnp.asarray([[0.23, -0.11, 0.2, 0.03]])
-    check_grads(f, (theta,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, (theta,), order=1, modes=("rev",))
 
 
 def test_fall_time_relaxation_is_continuous_and_differentiable():

@@ -4,9 +4,9 @@ differentiates."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 import jaxcaustics as jc
+from helpers import BOUNDARIES, check_grads64
 from jaxcaustics import water
 from jaxcaustics.water import Drops
 
@@ -45,7 +45,7 @@ def _stepwise(state, params, steps, drops):
     return state
 
 
-@pytest.mark.parametrize("boundary", ["reflect", "periodic"])
+@pytest.mark.parametrize("boundary", BOUNDARIES)
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("n", [16, 23])
 def test_fused_equals_single_steps(boundary, dtype, n):
@@ -75,7 +75,7 @@ def test_chunks_and_frames_agree():
                                rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("boundary", ["reflect", "periodic"])
+@pytest.mark.parametrize("boundary", BOUNDARIES)
 def test_check_grads_through_fused_simulate(boundary):
     """Forward and reverse mode through fused chunks, a drop inside a chunk, and the tail."""
     state = _state(16, jnp.float64)
@@ -88,7 +88,7 @@ def test_check_grads_through_fused_simulate(boundary):
 
     args = (state.height, jnp.asarray(0.45), jnp.asarray(0.99), drops.center[0],
             drops.strength[0])
-    check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, args, order=1, modes=("fwd", "rev"))
 
 
 def test_zero_steps_is_exact_and_velocity_roundtrips():
