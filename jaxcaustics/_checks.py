@@ -148,7 +148,7 @@ def as_float_array(name: str, x, *, shape=None, ndim=None, finite: bool = True,
     kind = np.dtype(x.dtype).kind
     if kind not in "biuf":
         raise TypeError(f"{name} must be real numbers, got dtype {x.dtype}")
-    if not is_traced(x):
+    if ((kind == "f" and finite) or max_abs is not None) and not is_traced(x):
         c = np.asarray(x)
         if kind == "f" and finite and not np.all(np.isfinite(c)):
             raise ValueError(f"{name} must be finite, found {int(np.sum(~np.isfinite(c)))} NaN/Inf values")

@@ -16,7 +16,7 @@ def default_drops(count: int = 3, seed: int | None = None, steps: int = 200) -> 
     inside the pool and fall during the first quarter of the run.
     """
     count = check_int("count", count, minimum=0)
-    steps = check_int("steps", steps, minimum=1)
+    steps = check_int("steps", steps, minimum=0)
     if seed is not None:
         seed = check_int("seed", seed, minimum=0)
     fixed = np.array([[-0.35, -0.2], [0.3, 0.25], [0.05, -0.45]])

@@ -43,7 +43,6 @@ from ._checks import (
     check_grid_size,
     check_int,
     check_scalar,
-    check_square_field,
     concrete,
     is_traced,
 )
@@ -204,7 +203,12 @@ def check_state(state: WaterState, name: str = "state") -> None:
         raise TypeError(f"{name} must be a WaterState, got {type(state).__name__}")
     for field in ("height", "velocity"):
         x = getattr(state, field)
-        check_square_field(f"{name}.{field}", x)
+        shape = np.shape(x)
+        if len(shape) != 2:
+            raise ValueError(f"{name}.{field} must be a 2-D (N, N) array, got shape {shape}")
+        if shape[0] != shape[1]:
+            raise ValueError(f"{name}.{field} must be square (N, N), got shape {shape}")
+        check_grid_size(f"{name}.{field} size N", shape[0])
         as_float_array(f"{name}.{field}", x, max_abs=MAX_FIELD_MAGNITUDE)
 
 

@@ -93,6 +93,16 @@ def test_constant_target_is_flat_water():
     fit = inv.fit_drops(np.ones((N, N)), 1, steps=STEPS, solver="gauss-newton", **FAST)
     assert np.all(np.isfinite(fit.theta)) and np.isfinite(fit.loss) and fit.loss < 1e-6
     assert abs(fit.theta[0, 3]) < 1e-3 and np.isfinite(fit.ssim) and np.isfinite(fit.psnr)
+    # a flat target has no caustic modulation: the caustic error is undefined (NaN, null in JSON)
+    assert np.isnan(fit.caustic_error) and fit.to_json()["caustic_error"] is None
+
+
+def test_one_caustic_error():
+    """inverse uses the library's definition (with its shape check), not a copy."""
+    assert inv.caustic_error is jc.metrics.caustic_error
+    a, b = np.full((4, 4), 1.5), np.array([[1.0, 2.0], [0.5, 1.5]]).repeat(2, 0).repeat(2, 1)
+    want = np.linalg.norm(a - b) / np.linalg.norm(b - 1)
+    np.testing.assert_allclose(float(inv.caustic_error(a, b)), want, rtol=1e-12)
 
 
 def test_zero_drops_is_well_defined():
