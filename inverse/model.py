@@ -32,7 +32,7 @@ def drop_heights(theta, n: int, steps: int, water: jc.WaterParams | None = None)
     theta = _check_theta(theta)
     n = check_grid_size("n", n)
     steps = check_int("steps", steps, minimum=0)
-    water = _check_params(water)
+    water = _check_params(water, "water")
     dtype = theta.dtype
     if theta.shape[0] == 0:
         return jnp.zeros((n, n), dtype)

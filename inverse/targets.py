@@ -12,6 +12,7 @@ import numpy as np
 
 import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
+from jaxcaustics.water import _check_params
 
 from .config import Optics
 
@@ -115,6 +116,7 @@ def synthetic_target(
     n = check_grid_size("n", n)
     steps = check_int("steps", steps, minimum=0)
     resolution = n if resolution is None else _check_resolution(resolution)
+    water = _check_params(water, "water")
     optics = Optics() if optics is None else optics
     if not isinstance(optics, Optics):
         raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")

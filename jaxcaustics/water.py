@@ -116,17 +116,19 @@ class WaterParams(eqx.Module):
         dtype = jnp.result_type(float)
         c = check_scalar("wave_speed", wave_speed, gt=0, dtype=dtype)
         dx = grid.spacing(n)
-        if time_step is None:
+        if time_step is None:  # Courant number c·dt/dx = 1/√2: (c·dt/dx)² = 1/2 exactly
             dt = dx / (c * math.sqrt(2.0))
+            courant2 = jnp.asarray(0.5, dtype)
         else:
             dt = check_scalar("time_step", time_step, gt=0, dtype=dtype)
+            courant2 = (c * dt / dx) ** 2
         gamma = check_scalar("damping_rate", damping_rate, ge=0, dtype=dtype)
         a = jnp.minimum(gamma * dt, MAX_DECAY_EXPONENT[jnp.dtype(dtype).itemsize])
         attenuation = jnp.exp(-a)
         # v ← λ(v + k'·L h) with k' = k/√λ is v ← √λ(√λ·v + k·L h): half the damping on each
         # side of the force (Strang splitting), second order in dt also when γ > 0 (with k' = k
         # it is first order). Stable whenever k ≤ 1/2, since (1 + λ)/(4λ) ≥ 1/(2√λ).
-        coupling = (c * dt / dx) ** 2 * jnp.exp(0.5 * a)
+        coupling = courant2 * jnp.exp(0.5 * a)
         return cls(coupling, attenuation, boundary)
 
 
@@ -212,12 +214,12 @@ def check_state(state: WaterState, name: str = "state") -> None:
         as_float_array(f"{name}.{field}", x, max_abs=MAX_FIELD_MAGNITUDE)
 
 
-def _check_params(params) -> WaterParams:
+def _check_params(params, name: str = "params") -> WaterParams:
     """`params`, or the paper's `WaterParams()` for `None` (built at call time)."""
     if params is None:
         return WaterParams()
     if not isinstance(params, WaterParams):
-        raise TypeError(f"params must be a WaterParams, got {type(params).__name__}")
+        raise TypeError(f"{name} must be a WaterParams, got {type(params).__name__}")
     check_stable(params.coupling, params.attenuation)
     return params
 

@@ -164,7 +164,9 @@ CASES = [
     ("unconstrain-theta", lambda: inv.unconstrain(Z(4), inv.Bounds(), 5), ValueError, "theta must have 2 dimension"),
     ("heights-theta", lambda: drop_heights(Z(1, 3), 8, 2), ValueError, "theta must have shape (M, 4) or (M, 5)"),
     ("heights-n", lambda: drop_heights(Z(1, 4), 2.5, 2), TypeError, "n must be an integer"),
-    ("heights-water", lambda: drop_heights(Z(1, 4), 8, 2, "paper"), TypeError, "params must be a WaterParams"),
+    ("heights-water", lambda: drop_heights(Z(1, 4), 8, 2, "paper"), TypeError, "water must be a WaterParams"),
+    ("synthetic-water", lambda: inv.synthetic_target(ONE, 16, 4, water="paper"), TypeError, "water must be a WaterParams"),
+    ("synthetic-optics", lambda: inv.synthetic_target(ONE, 16, 4, optics=1.0), TypeError, "optics must be an inverse.Optics"),
     # --- fit_drops (all before any compile)
     ("fit-schedule-empty", lambda: fit(schedule=()), ValueError, "schedule must have at least one"),
     ("fit-schedule-str", lambda: fit(schedule="fine"), TypeError, "schedule"),
