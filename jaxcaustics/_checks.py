@@ -148,16 +148,20 @@ def as_float_array(name: str, x, *, shape=None, ndim=None, finite: bool = True,
     kind = np.dtype(x.dtype).kind
     if kind not in "biuf":
         raise TypeError(f"{name} must be real numbers, got dtype {x.dtype}")
+    if dtype is None:
+        dtype = jnp.result_type(x) if kind == "f" else jnp.result_type(float)
     if ((kind == "f" and finite) or max_abs is not None) and not is_traced(x):
         c = np.asarray(x)
         if kind == "f" and finite and not np.all(np.isfinite(c)):
             raise ValueError(f"{name} must be finite, found {int(np.sum(~np.isfinite(c)))} NaN/Inf values")
-        if max_abs is not None and c.size:
+        if c.size and (max_abs is not None or finite):
             big = float(np.max(np.abs(np.where(np.isfinite(c), c, 0))))
-            if big > max_abs:
+            if max_abs is not None and big > max_abs:
                 raise ValueError(f"{name} must satisfy |{name}| <= {max_abs:g}, got {big:g}")
-    if dtype is None:
-        dtype = jnp.result_type(x) if kind == "f" else jnp.result_type(float)
+            limit = float(jnp.finfo(dtype).max)
+            if finite and big > limit:
+                raise ValueError(f"{name} must satisfy |{name}| <= {limit:g} (the {jnp.dtype(dtype).name} "
+                                 f"range), got {big:g}")
     out = jnp.asarray(x, dtype)
     if ndim is not None and out.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {out.shape}")
