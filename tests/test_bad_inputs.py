@@ -272,3 +272,60 @@ def test_integer_heights_are_converted_not_frozen():
     out = jc.step(s)
     assert float(jnp.abs(out.velocity).max()) > 0.1  # the peak moves: 2·(0 − 1)·0.995
     np.testing.assert_allclose(float(out.height[4, 4]), 1 - 2 * 0.995, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# The helpers themselves (jaxcaustics._checks)
+
+
+def test_check_int_accepts_integers_only():
+    from jaxcaustics._checks import check_int
+
+    assert check_int("n", np.int64(5)) == 5 and check_int("n", np.array(3)) == 3
+    assert check_int("n", jnp.asarray(4), minimum=4, maximum=4) == 4
+    for bad in (True, np.bool_(False), 2.0, 2.5, np.float64(2), [3], "3", None, 1j):
+        with pytest.raises(TypeError, match="n must be an integer"):
+            check_int("n", bad)
+    with pytest.raises(ValueError, match="n must be an integer <= 7, got 8"):
+        check_int("n", 8, maximum=7)
+
+
+def test_check_bool_and_choice_refuse_lookalikes():
+    from jaxcaustics._checks import check_bool, check_choice
+
+    assert check_bool("flag", np.bool_(True)) is True
+    for bad in ("no", 0, 1, None):
+        with pytest.raises(TypeError, match="flag must be True or False"):
+            check_bool("flag", bad)
+    assert check_choice("mode", "a", ("a", "b")) == "a"
+    with pytest.raises(ValueError, match=r"mode must be one of \('a', 'b'\), got 'A'"):
+        check_choice("mode", "A", ("a", "b"))
+    with pytest.raises(TypeError, match="mode must be one of"):
+        check_choice("mode", jnp.zeros(3), ("a", "b"))
+
+
+def test_shape_checks_run_under_jit_value_checks_are_skipped():
+    """Shapes are known while tracing: checked. Values are not: a traced negative radius is
+    the caller's responsibility (documented in _checks)."""
+    import jax
+
+    s = jc.rest_state(TINY, jnp.float64)
+    with pytest.raises(ValueError, match=r"center must have shape \(2,\)"):
+        jax.jit(lambda c: jc.add_drop(s, c, 0.1, 0.1).height)(jnp.zeros(3))
+    with pytest.raises(TypeError, match="start must be a scalar integer"):
+        jax.jit(lambda t: jc.simulate(s, None, 2, start=t).height)(1.5)
+    out = jax.jit(lambda r: jc.add_drop(s, (0.0, 0.0), r, 0.1).height)(-0.1)
+    assert out.shape == (TINY, TINY)
+
+
+def test_as_float_array_converts_traced_tuples_and_integers():
+    import jax
+
+    from jaxcaustics._checks import as_float_array
+
+    f = jax.jit(lambda a, b: as_float_array("c", (a, b), shape=(2,)))
+    np.testing.assert_array_equal(np.asarray(f(1.0, 2.0)), [1.0, 2.0])
+    ints = as_float_array("h", np.arange(4, dtype=np.int32))
+    assert jnp.issubdtype(ints.dtype, jnp.floating)
+    with pytest.raises(ValueError, match=r"h must satisfy \|h\| <= 3.40282e\+38 \(the float32 range\)"):
+        as_float_array("h", np.array([1e39]), dtype=jnp.float32)
