@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 import inverse as inv
 import jaxcaustics as jc
+from helpers import check_grads64
 from inverse.bench import recovery
 from inverse.model import render_drops
 
@@ -73,7 +73,7 @@ def test_loss_gradient_through_simulate_and_caustics():
         return inv.loss(img, target)
 
     theta = jnp.asarray([[0.23, -0.11, 0.2, 0.03]])
-    check_grads(f, (theta,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, (theta,), order=1, modes=("rev",))
 
 
 def test_fall_time_relaxation_is_continuous_and_differentiable():
@@ -93,6 +93,16 @@ def test_constant_target_is_flat_water():
     fit = inv.fit_drops(np.ones((N, N)), 1, steps=STEPS, solver="gauss-newton", **FAST)
     assert np.all(np.isfinite(fit.theta)) and np.isfinite(fit.loss) and fit.loss < 1e-6
     assert abs(fit.theta[0, 3]) < 1e-3 and np.isfinite(fit.ssim) and np.isfinite(fit.psnr)
+    # a flat target has no caustic modulation: the caustic error is undefined (NaN, null in JSON)
+    assert np.isnan(fit.caustic_error) and fit.to_json()["caustic_error"] is None
+
+
+def test_one_caustic_error():
+    """inverse uses the library's definition (with its shape check), not a copy."""
+    assert inv.caustic_error is jc.metrics.caustic_error
+    a, b = np.full((4, 4), 1.5), np.array([[1.0, 2.0], [0.5, 1.5]]).repeat(2, 0).repeat(2, 1)
+    want = np.linalg.norm(a - b) / np.linalg.norm(b - 1)
+    np.testing.assert_allclose(float(inv.caustic_error(a, b)), want, rtol=1e-12)
 
 
 def test_zero_drops_is_well_defined():
