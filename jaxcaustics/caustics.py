@@ -35,7 +35,14 @@ from . import grid
 from ._kernels import cell_corners, cell_mean, materialized
 from ._splat import splat_cells
 from .footprint import box_splat
-from ._checks import check_choice, check_square_field
+from ._checks import (
+    as_float_array,
+    check_bool,
+    check_choice,
+    check_grid_size,
+    check_int,
+    check_square_field,
+)
 from .optics import DEFAULT_IOR, check_depth, check_ior, check_light_dir, transmit, unit
 from .scene.intersect import horizontal_plane
 from .surface import check_lit_surface, corner_slopes, normal_components
@@ -156,27 +163,18 @@ _floor_caustics_jit = jax.jit(
 
 def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel):
     """Check arguments before any work; return arrays in a common float dtype and statics."""
-    if np.ndim(height) != 2:
-        raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
+    height = as_float_array("height", height, ndim=2)
     check_square_field("height", height)
     check_depth(depth)
     check_ior(ior)
     check_light_dir(light_dir)
     check_lit_surface(height, depth, light_dir)
-    if not isinstance(fresnel, (bool, np.bool_)):
-        raise TypeError(f"fresnel must be a bool, got {fresnel!r}")
-    n = np.shape(height)[0]
-    resolution = n if resolution is None else resolution
-    if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
-        raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
-    resolution = int(resolution)
+    check_bool("fresnel", fresnel)
     check_choice("method", method, METHODS)
-    samples = default_samples(n, resolution, method) if samples is None else samples
-    if isinstance(samples, bool) or int(samples) != samples or samples < 1:
-        raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
-    height = jnp.asarray(height)
-    if not jnp.issubdtype(height.dtype, jnp.floating):
-        height = height.astype(jnp.result_type(float))
+    n = height.shape[0]
+    resolution = check_grid_size("resolution", n if resolution is None else resolution)
+    samples = check_int("samples", default_samples(n, resolution, method) if samples is None else samples,
+                        minimum=1)
     dtype = height.dtype
     return (
         height,
@@ -184,7 +182,7 @@ def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel
         jnp.asarray(ior, dtype),
         jnp.asarray(light_dir, dtype),
         resolution,
-        int(samples),
+        samples,
     )
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import concrete
+from ._checks import as_float_array, check_scalar, concrete
 
 DEFAULT_IOR = 1.333
 """Water's index of refraction (air = 1)."""
@@ -18,29 +18,14 @@ MIN_LIGHT_ELEVATION = 1e-3
 """Smallest accepted `-l_y` of the unit light direction: grazing light is refused."""
 
 
-def _vector(name: str, x):
-    """`x` as an array (tuples of traced scalars are fine), or `TypeError` naming `name`."""
-    try:
-        x = jnp.asarray(x)
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"{name} must be numeric, got {x!r}") from e
-    if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
-        raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
-    return x
-
-
 def check_light_dir(light_dir) -> None:
     """Raise unless `light_dir` is a 3-vector; if concrete, finite and pointing down.
 
     `ValueError` for the shape and values, `TypeError` for non-numeric input."""
-    v = _vector("light_dir", light_dir)
-    if v.shape != (3,):
-        raise ValueError(f"light_dir must be a 3-vector (x, y, z), got shape {v.shape}")
+    v = as_float_array("light_dir", light_dir, shape=(3,))
     c = concrete(v)
     if c is None:
         return
-    if not np.all(np.isfinite(c)):
-        raise ValueError(f"light_dir must be finite, got {c}")
     norm = np.linalg.norm(c)
     if norm == 0 or -c[1] / norm < MIN_LIGHT_ELEVATION:
         raise ValueError(
@@ -54,22 +39,17 @@ def check_ior(ior) -> None:
 
     An index below 1 (water less dense than air) would reflect light totally at the surface
     from above: nothing in this package models that, so it is refused."""
-    v = _vector("ior", ior)
+    v = as_float_array("ior", ior)
     if v.ndim > 1 or (v.ndim == 1 and v.shape != (3,)):
         raise ValueError(f"ior must be a scalar or a 3-vector (r, g, b), got shape {v.shape}")
     c = concrete(v)
-    if c is not None and (not np.all(np.isfinite(c)) or np.any(c < 1)):
+    if c is not None and np.any(c < 1):
         raise ValueError(f"ior must be finite and >= 1 (air is 1, water 1.333), got {c}")
 
 
 def check_depth(depth) -> None:
     """Raise unless `depth` is a scalar; if concrete, finite and > 0 (`TypeError` if not numeric)."""
-    v = _vector("depth", depth)
-    if v.ndim != 0:
-        raise ValueError(f"depth must be a scalar, got shape {v.shape}")
-    c = concrete(v)
-    if c is not None and not (np.isfinite(c) and c > 0):
-        raise ValueError(f"depth must be finite and > 0, got {c}")
+    check_scalar("depth", depth, gt=0)
 
 
 def unit(v: jnp.ndarray) -> jnp.ndarray:

@@ -52,7 +52,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_choice, check_square_field, concrete
+from ._checks import (
+    as_float_array,
+    check_bool,
+    check_choice,
+    check_grid_size,
+    check_int,
+    check_square_field,
+    concrete,
+)
 from .metrics import box_downsample as box_downsample
 from .metrics import caustic_error as caustic_error
 from .metrics import relative_error as relative_error
@@ -169,8 +177,7 @@ def _check_optics(light_dir, ior, depth, fresnel, scalar_ior=False) -> None:
     if scalar_ior and np.ndim(ior) != 0:
         raise ValueError(f"ior must be a scalar here, got shape {np.shape(ior)}")
     check_depth(depth)
-    if not isinstance(fresnel, (bool, np.bool_)):
-        raise TypeError(f"fresnel must be a bool, got {fresnel!r}")
+    check_bool("fresnel", fresnel)
 
 
 def _entry_args(x0, z0, dtype):
@@ -280,10 +287,8 @@ def _floor_caustics(surface, l, iors, depth, key, *, resolution, side, fresnel, 
 
 
 def _side(photons_per_pixel) -> int:
-    p = photons_per_pixel
-    if isinstance(p, bool) or not isinstance(p, (int, np.integer)) or p < 1:
-        raise ValueError(f"photons_per_pixel must be a positive integer (a perfect square), got {p!r}")
-    s = math.isqrt(int(p))
+    p = check_int("photons_per_pixel", photons_per_pixel, minimum=1)
+    s = math.isqrt(p)
     if s * s != p:
         raise ValueError(
             f"photons_per_pixel must be a perfect square (an s×s stratum grid per pixel), got {p}"
@@ -342,12 +347,13 @@ def floor_caustics(
             raise ValueError(f"the surface reaches {float(bound):.4g} below rest, at or below the "
                              f"floor y = -depth = {-float(depth):.4g}: depth must exceed its trough")
     else:
+        height = as_float_array("height", height, ndim=2)
         check_square_field("height", height)
         check_lit_surface(height, depth, None)  # troughs above the floor, no overflow
         if resolution is None:
             resolution = np.shape(height)[0]
-    if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
-        raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
+    resolution = check_grid_size("resolution", resolution)
+    check_int("seed", seed)
     side = _side(photons_per_pixel)
 
     surface = _as_surface(height, interpolant)

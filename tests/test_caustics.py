@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
-from jax.test_util import check_grads
 
 import jaxcaustics as jc
 from jaxcaustics import caustics
+from helpers import check_grads64
 
 
 def gaussian_heights(n, amplitude, width=0.25, center=(0.0, 0.0), dtype=jnp.float64):
@@ -31,7 +31,7 @@ def random_surface(n, seed, amplitude=0.01, modes=4):
 
 
 def caustic_error(a, b):
-    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b - 1))
+    return float(jc.metrics.caustic_error(a, b))
 
 
 # --- flat water ------------------------------------------------------------------------------
@@ -168,7 +168,7 @@ def test_grads_wrt_heights(case):
     def f(h):
         return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), r, 1, True)[0]
 
-    check_grads(f, (h,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, (h,), modes=("fwd", "rev"))
 
 
 @pytest.mark.parametrize("case", ["smooth", "near_fold"])
@@ -181,13 +181,13 @@ def test_grads_wrt_optics(case):
         return caustics._floor_caustics(h, depth, ior, light, r, 2, True)[0]
 
     args = (jnp.asarray(1.0), jnp.asarray(1.333), jnp.array([0.15, -1.0, 0.1]))
-    check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, args, modes=("fwd", "rev"))
 
 
 def test_grads_chromatic_and_public_entry_point():
     h = gaussian_heights(8, 0.02, center=(0.03, 0.01)) + 0.002 * random_surface(8, 5)
     f = lambda h, ior: jc.floor_caustics(h, ior=ior, resolution=8, light_dir=(0.1, -1.0, 0.0))  # noqa: E731
-    check_grads(f, (h, jnp.array([1.33, 1.335, 1.34])), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, (h, jnp.array([1.33, 1.335, 1.34])), modes=("rev",))
 
 
 # --- stress ------------------------------------------------------------------------------------
@@ -306,7 +306,6 @@ def test_default_samples_make_flat_water_exact():
         (dict(ior=-1.3), "ior"),
         (dict(ior=np.ones(2)), "ior"),
         (dict(resolution=1), "resolution"),
-        (dict(resolution=2.5), "resolution"),
         (dict(samples=0), "samples"),
     ],
 )
@@ -315,12 +314,19 @@ def test_bad_arguments_are_refused(kwargs, match):
         jc.floor_caustics(jnp.zeros((8, 8)), **kwargs)
 
 
+@pytest.mark.parametrize("kwargs,match", [(dict(resolution=2.5), "resolution"), (dict(resolution=[32]), "resolution"),
+                                          (dict(samples=1.5), "samples"), (dict(fresnel="no"), "fresnel")])
+def test_wrong_types_are_refused(kwargs, match):
+    with pytest.raises(TypeError, match=match):
+        jc.floor_caustics(jnp.zeros((8, 8)), **kwargs)
+
+
 @pytest.mark.parametrize(
     "height,match",
     [
         (np.zeros((8, 9)), "square"),
-        (np.zeros(8), "2-D"),
-        (np.zeros((2, 8, 8)), "2-D"),
+        (np.zeros(8), "height must have 2 dimension"),
+        (np.zeros((2, 8, 8)), "height must have 2 dimension"),
         (np.zeros((1, 1)), "2×2"),
         (np.full((8, 8), np.nan), "finite"),
         (np.full((8, 8), np.inf), "finite"),

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 from jaxcaustics._splat import splat_cells
+from helpers import check_grads64, jittered_lattice
 
 
 def reference_splat(px, pz, wc, cw, samples, r):
@@ -37,12 +37,8 @@ def reference_splat(px, pz, wc, cw, samples, r):
 def random_cells(n, r, seed, spread=0.3, margin=0.0):
     """Corner positions of a jittered, folded lattice over the map (some points off the map
     when `margin` > 0), random positive corner and cell weights."""
-    rng = np.random.default_rng(seed)
-    c = np.linspace(-0.5 - margin, r - 0.5 + margin, n + 1)
-    pz, px = np.meshgrid(c, c, indexing="ij")
-    step = (r + 2 * margin) / n
-    px = px + spread * step * rng.normal(size=px.shape)
-    pz = pz + spread * step * rng.normal(size=pz.shape)
+    px, pz = jittered_lattice(n, r, seed, spread, margin)
+    rng = np.random.default_rng(seed + 1)
     wc = rng.uniform(0.2, 1.0, size=px.shape)
     cw = rng.uniform(0.5, 1.5, size=(n, n))
     return tuple(jnp.asarray(a) for a in (px, pz, wc, cw))
@@ -98,7 +94,7 @@ def test_check_grads():
     n, r = 5, 10
     args = random_cells(n, r, seed=3, margin=1.0)
     f = jax.jit(lambda *a: splat_cells(*a, 2, r))
-    check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(f, args, modes=("fwd", "rev"))
 
 
 def test_vmap_matches_loop():

@@ -9,6 +9,7 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxcaustics.footprint import MIN_WIDTH, box_splat, box_weights, deposit
+from helpers import jittered_lattice
 
 
 def reference_box(px, pz, flux, r, taps):
@@ -31,15 +32,10 @@ def reference_box(px, pz, flux, r, taps):
 def random_footprints(m, r, seed, spread=0.3, margin=0.0, scale=1.0):
     """Corners of a jittered (folded where `spread` is large) lattice over the floor, partly off
     it when `margin` > 0, its cells scaled about their centres by `scale`; random fluxes."""
-    rng = np.random.default_rng(seed)
-    c = np.linspace(-0.5 - margin, r - 0.5 + margin, m + 1)
-    pz, px = np.meshgrid(c, c, indexing="ij")
-    step = (r + 2 * margin) / m
-    px = px + spread * step * rng.normal(size=px.shape)
-    pz = pz + spread * step * rng.normal(size=pz.shape)
+    px, pz = jittered_lattice(m, r, seed, spread, margin)
     mid = (r - 1) / 2
     px, pz = mid + scale * (px - mid), mid + scale * (pz - mid)
-    flux = rng.uniform(0.5, 1.5, size=(m, m))
+    flux = np.random.default_rng(seed + 1).uniform(0.5, 1.5, size=(m, m))
     return tuple(jnp.asarray(a) for a in (px, pz, flux))
 
 

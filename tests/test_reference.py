@@ -362,7 +362,7 @@ def test_bad_input(kwargs, match):
 
 @pytest.mark.parametrize(
     "height, match",
-    [(np.zeros((8, 9)), "height must be square"), (np.zeros(8), "height must be a 2-D"),
+    [(np.zeros((8, 9)), "height must be square"), (np.zeros(8), "height must have 2 dimension"),
      (np.full((8, 8), np.nan), "height must be finite")],
 )
 def test_bad_heights(height, match):

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 from render import output, shade
+from helpers import check_grads64
 
 IOR = 1.333
 
@@ -95,14 +95,14 @@ def test_shading_gradients_against_finite_differences():
     def f(n, albedo, l):
         return shade.phong(albedo, shade.normalize(n), shade.normalize(l), v, specular=0.3, shininess=8.0)
 
-    check_grads(jax.jit(f), (n, albedo, l), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(jax.jit(f), (n, albedo, l), modes=("fwd", "rev"))
 
     def g(n):
         d = jnp.broadcast_to(-v, n.shape)
         t, tr = shade.refract(d, shade.normalize(n), IOR)
         return shade.water_tint(tr * t, 0.5)
 
-    check_grads(jax.jit(g), (n,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(jax.jit(g), (n,), modes=("fwd", "rev"))
 
 
 def test_output_encoding():

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
+from helpers import check_grads64
 
 import jaxcaustics as jc
 
@@ -86,7 +86,7 @@ def test_spacing_argument_scales_slopes():
 def test_grad_normals(method):
     rng = np.random.default_rng(1)
     h = jnp.asarray(0.05 * rng.standard_normal((16, 16)))
-    check_grads(jax.jit(lambda h: jc.normals(h, method)), (h,), order=2, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(jax.jit(lambda h: jc.normals(h, method)), (h,), order=2)
 
 
 @pytest.mark.parametrize(
