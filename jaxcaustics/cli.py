@@ -53,7 +53,7 @@ def cmd_simulate(args) -> int:
 
     import jaxcaustics as jc
     from jaxcaustics.image import caustics_to_image, check_writable, heights_to_image
-    from jaxcaustics.scenes import default_drops
+    from jaxcaustics.drops import default_drops
 
     with option("--out"):
         out = check_writable(args.out, 1)

@@ -38,7 +38,7 @@ photons. Measured (32² map, RMS vs a 16384-photons/pixel run, P = 4 … 1024): 
 fold-free bump and −0.70 on a bump past the fold; RMS 0.14, 0.052, 0.021, 0.0082, 0.0029 at
 P = 4, 16, 64, 256, 1024 (intensities up to ~2). The test asserts a slope ≤ −0.6.
 
-**Sampled heights** go through `surfaces.Interpolated`: by default (`interpolant="bicubic"`) the
+**Sampled heights** go through `analytic.Interpolated`: by default (`interpolant="bicubic"`) the
 C² cubic B-spline *interpolant* of the samples with mirrored (half-sample symmetric) extension
 about the pool edge; `"catmull-rom"` is the C¹ alternative.
 """
@@ -67,7 +67,7 @@ from .metrics import relative_error as relative_error
 from .optics import check_depth, check_ior, check_light_dir, transmit
 from .scene.intersect import horizontal_plane
 from .surface import check_lit_surface, normal_components
-from .surfaces import INTERPOLANTS, Interpolated, Surface, height_and_gradient
+from .analytic import INTERPOLANTS, Interpolated, Surface, height_and_gradient
 
 BATCH = 1 << 18
 """Photons traced per chunk (bounded memory: ~0.1 GB of temporaries in float64)."""
@@ -313,7 +313,7 @@ def floor_caustics(
     **Arguments:**
 
     - `height`: `(N, N)` heights on the cell-centre grid (world units; traced through the
-      `interpolant`, mirrored about the pool edge), or a `surfaces.Surface` (analytic heights
+      `interpolant`, mirrored about the pool edge), or a `analytic.Surface` (analytic heights
       and slopes).
     - `depth`: floor depth below the rest plane, world units, > 0.
     - `ior`: water's index of refraction (> 0), or a 3-vector `(r, g, b)`: then one trace per

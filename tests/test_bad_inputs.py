@@ -12,7 +12,7 @@ import jaxcaustics as jc
 from helpers import TINY, count_traces
 from inverse.model import drop_heights
 from jaxcaustics import metrics
-from jaxcaustics.scenes import default_drops
+from jaxcaustics.drops import default_drops
 from jaxcaustics.water import Drops, WaterParams, WaterState
 
 WP = WaterParams.from_physical

@@ -348,10 +348,10 @@ REFERENCE_BOUNDS = {"bump": 0.06, "bump_fold": 0.03, "sines_fold": 0.04, "drople
 
 @pytest.mark.parametrize("name", sorted(REFERENCE_BOUNDS))
 def test_matches_reference_tracer(name):
-    from jaxcaustics import metrics, reference, surfaces
+    from jaxcaustics import analytic, metrics, reference
 
     n, r = 128, 64
-    surface = surfaces.default_suite(n)[name]
+    surface = analytic.default_suite(n)[name]
     heights = jnp.asarray(surface.sample(n) if hasattr(surface, "sample") else surface)
     exact = reference.floor_caustics(heights, resolution=r, photons_per_pixel=1024)
     fast = jc.floor_caustics(heights, resolution=r)

@@ -12,7 +12,7 @@ import pytest
 import jaxcaustics
 import jaxcaustics as jc
 from jaxcaustics import cli
-from jaxcaustics.scenes import default_drops
+from jaxcaustics.drops import default_drops
 
 SCRIPT = Path(sys.executable).with_name("jaxcaustics")  # the installed console script
 F32 = dict(rtol=1e-5, atol=1e-7)  # float32 rounding (fused vs single-step paths)

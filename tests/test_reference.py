@@ -9,7 +9,7 @@ import pytest
 
 from jaxcaustics import grid
 from jaxcaustics import reference as ref
-from jaxcaustics import surfaces as S
+from jaxcaustics import analytic as S
 
 IOR = 1.333
 

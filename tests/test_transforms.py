@@ -199,7 +199,7 @@ def test_defaults_follow_x64_at_call_time():
 
 def test_no_jax_arrays_built_at_import():
     code = (
-        "import jaxcaustics, jaxcaustics.water, jaxcaustics.scenes, jaxcaustics.metrics, inverse, "
+        "import jaxcaustics, jaxcaustics.water, jaxcaustics.drops, jaxcaustics.metrics, inverse, "
         "inverse.drops, inverse.freeform, inverse.targets, inverse.config\n"
         "from jax._src import xla_bridge\n"
         "print(xla_bridge.backends_are_initialized())"

@@ -6,7 +6,7 @@ after jit (float32, 2 CPU cores here), compile times apart, the reverse-mode gra
 respect to the heights, of `sum(map²)`) as a multiple of the forward call, and the caustic
 error `‖a − b‖ / ‖b − 1‖` (plain relative L2 `‖a − b‖ / ‖b‖` beside it) against the exact
 photon tracer `jaxcaustics.reference.floor_caustics`, averaged over the default test suite
-(`jaxcaustics.surfaces.default_suite`, flat water left out: its modulation is zero).
+(`jaxcaustics.analytic.default_suite`, flat water left out: its modulation is zero).
 
 Inputs: the fast method sees each surface sampled at `N` cell centres; the reference traces
 the analytic surface (the droplets, which exist only as simulated heights, through the
@@ -24,7 +24,6 @@ line, labels `N/R`; `<out>/caustics.json` holds every number.
 
 from __future__ import annotations
 
-import inspect
 import statistics
 import time
 from pathlib import Path
@@ -56,46 +55,13 @@ def _compile(fn, arg):
     return time.perf_counter() - t0
 
 
-def _methods():
-    """`[(method or None, label)]`: the splat methods `floor_caustics` offers."""
-    from jaxcaustics import caustics
-
-    if "method" in inspect.signature(caustics.floor_caustics).parameters:
-        return list(getattr(caustics, "METHODS", ("points",)))
-    return [None]
-
-
-def _default_samples(n, r, method):
-    from jaxcaustics import caustics
-
-    if method is None:
-        return caustics.default_samples(n, r)
-    return caustics.default_samples(n, r, method)
-
-
 def _suite(n_fine):
-    """name → (analytic surface for the reference, `f(n)` → heights sampled at n)."""
-    from jaxcaustics import surfaces
+    """name → the analytic surface (or the fine simulated run's bicubic interpolant) that the
+    reference traces."""
+    from jaxcaustics import analytic
 
-    out = {}
-    for name, s in surfaces.default_suite(n_fine).items():
-        if name == "flat":
-            continue
-        if not isinstance(s, surfaces.Surface):  # simulated heights: bicubic of the fine run
-            s = surfaces.Sampled(s) if hasattr(surfaces, "Sampled") else _sampled(s)
-        out[name] = s
-    return out
-
-
-def _sampled(heights):
-    from jaxcaustics import surfaces
-
-    for obj in vars(surfaces).values():
-        if isinstance(obj, type) and issubclass(obj, surfaces.Surface):
-            params = inspect.signature(obj.__init__).parameters
-            if "heights" in params:
-                return obj(heights)
-    raise RuntimeError("jaxcaustics.surfaces has no sampled-heights Surface")
+    return {name: s if isinstance(s, analytic.Surface) else analytic.Interpolated(s)
+            for name, s in analytic.default_suite(n_fine).items() if name != "flat"}
 
 
 def _reference(surfaces_, r, photons, cache: Path, quiet=False):
@@ -183,7 +149,7 @@ def main(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from jaxcaustics import caustics
+    from jaxcaustics import caustics, metrics
 
     quick = bool(getattr(args, "quick", False))
     out = Path(getattr(args, "out", None) or ".")
@@ -206,25 +172,23 @@ def main(args) -> int:
     heights = {n: {name: jnp.asarray(s.sample(n), jnp.float32) for name, s in suite.items()} for n in ns}
 
     rows = []
-    methods = _methods()
+    methods = caustics.METHODS
     header = (f"{'method':>7} {'N':>4} {'R':>5} {'S':>3} {'fwd ms':>8} {'grad×':>6} {'cmp fwd s':>9} "
               f"{'cmp grad s':>10} {'caustic err':>11} {'rel L2':>8} {'ref noise':>9}")
     print(header)
     for method in methods:
         for n in ns:
             for r in rs:
-                s0 = _default_samples(n, r, method)
+                s0 = caustics.default_samples(n, r, method)
                 options = ((s0, True),) if quick or n != 256 else ((s0, True), (2 * s0, False))
                 for s, is_default in options:
-                    kw = dict(resolution=r, samples=s)
-                    if method is not None:
-                        kw["method"] = method
+                    kw = dict(resolution=r, samples=s, method=method)
                     fwd = jax.jit(lambda h, kw=kw: caustics.floor_caustics(h, **kw))
                     h0 = heights[n]["sines_fold"]
                     c_fwd = _compile(fwd, h0)
                     t_fwd, reps = _timeit(fwd, h0, budget)
-                    row = dict(method=method or "default", n=n, r=r, samples=s, default=is_default,
-                               option=f"{method or 'default'} S={'default' if is_default else '2×default'}",
+                    row = dict(method=method, n=n, r=r, samples=s, default=is_default,
+                               option=f"{method} S={'default' if is_default else '2×default'}",
                                time_s=t_fwd, reps=reps, compile_s=c_fwd)
                     if is_default:
                         grad = jax.jit(jax.grad(lambda h, kw=kw: jnp.sum(caustics.floor_caustics(h, **kw) ** 2)))
@@ -237,8 +201,8 @@ def main(args) -> int:
                         a = np.asarray(fwd(hn), np.float64)
                         b, nz = ref[name]
                         b = _box(b, r_ref // r)
-                        ce = float(np.linalg.norm(a - b) / np.linalg.norm(b - 1))
-                        re = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+                        ce = float(metrics.caustic_error(a, b))
+                        re = float(metrics.relative_error(a, b))
                         noise = float(np.linalg.norm(_box(nz, r_ref // r)) / np.linalg.norm(b - 1))
                         per[name] = dict(caustic_error=ce, relative_error=re, reference_noise=noise)
                         errs.append(ce)
@@ -276,7 +240,7 @@ def main(args) -> int:
     print("\nDefault settings against the front (time ratio: the front's time at ≤ this error / "
           "this time; error ratio: the front's error at ≤ this time / this error):")
     for r in rows:
-        if r["default"] and r["method"] in ("default", getattr(caustics, "METHODS", ("default",))[0]):
+        if r["default"] and r["method"] == caustics.METHODS[0]:
             print(f"  N={r['n']:4d} R={r['r']:5d}: time ×{r['front_time_ratio']:.2f}, error ×{r['front_error_ratio']:.2f}"
                   f"{'  (on the front)' if r['pareto'] else ''}")
     result = dict(

@@ -1,4 +1,4 @@
-"""Built-in default scenes."""
+"""Built-in droplets: the default pool's drops."""
 
 from __future__ import annotations
 
