@@ -66,6 +66,75 @@ class Fragments(eqx.Module):
 
 
 # ----------------------------------------------------------------------------- clipping
+#
+# Internally triangle data is "structure of arrays": a component array has shape (3, N), one
+# row per corner, so that per-corner and per-edge arithmetic is plain elementwise work.
+
+
+def _select(conds, values, default):
+    """`values[k]` for the first true `conds[k]` (elementwise), else `default`: exact, no arithmetic."""
+    out = default
+    for c, v in zip(reversed(conds), reversed(values)):
+        out = jnp.where(c, v, out)
+    return out
+
+
+def _clip_near_soa(p):
+    """Near-plane clipping of `p` `(4, 3, F)` (component, corner, triangle) clip coordinates.
+
+    **Returns:** `(sub, bary, valid)`: `(4, 3, 2F)` sub-triangle clip coordinates (sub-triangle
+    `s·F + f` is piece `s` of triangle `f`), `(3, 3, 2F)` sub-vertex weights (corner, original
+    vertex) and `(2F,)` bool.
+    """
+    n = p.shape[-1]
+    d = p[2] + p[3]  # (3, F) signed distance to the near plane z + w = 0
+    inside = d >= 0
+    one, zero = jnp.ones((n,), p.dtype), jnp.zeros((n,), p.dtype)
+    unit = [[one if m == k else zero for m in range(3)] for k in range(3)]
+    points, weights, keep = [], [], []
+    for k in range(3):
+        k1 = (k + 1) % 3
+        a_in = inside[k]
+        crosses = inside[k] != inside[k1]
+        # From the inside end to the outside end, whichever order the face lists them in.
+        p_in, p_out = jnp.where(a_in, p[:, k], p[:, k1]), jnp.where(a_in, p[:, k1], p[:, k])
+        d_in, d_out = jnp.where(a_in, d[k], d[k1]), jnp.where(a_in, d[k1], d[k])
+        t = jnp.where(crosses, d_in / jnp.where(crosses, d_in - d_out, 1.0), 0.0)
+        w_in = [jnp.where(a_in, unit[k][m], unit[k1][m]) for m in range(3)]
+        w_out = [jnp.where(a_in, unit[k1][m], unit[k][m]) for m in range(3)]
+        points += [p[:, k], (1 - t) * p_in + t * p_out]
+        weights += [jnp.stack(unit[k]), jnp.stack([(1 - t) * w_in[m] + t * w_out[m] for m in range(3)])]
+        keep += [a_in, crosses]
+    # Kept candidates in cyclic order (v0, e01, v1, e12, v2, e20) form a polygon of 0, 3 or 4 points.
+    rank, ranks = jnp.zeros((n,), jnp.int32), []
+    for k in keep:
+        rank = rank + k
+        ranks.append(rank)
+    poly, poly_w = [], []
+    for slot in range(4):
+        conds = [k & (r == slot + 1) for k, r in zip(keep, ranks)]
+        poly.append(_select(conds, points, points[0]))
+        poly_w.append(_select(conds, weights, weights[0]))
+    fan = ((0, 1, 2), (0, 2, 3))
+    sub = jnp.concatenate([jnp.stack([poly[c] for c in tri], axis=1) for tri in fan], axis=-1)
+    bary = jnp.concatenate([jnp.stack([poly_w[c] for c in tri], axis=0) for tri in fan], axis=-1)
+    valid = jnp.concatenate([rank >= 3, rank == 4])
+    return sub, bary, valid
+
+
+def _no_clipping(p):
+    """`_clip_near_soa` when no vertex is behind the near plane: the triangles themselves."""
+    n = p.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype)[:, :, None], (3, 3, n))
+    return (jnp.concatenate([p, p], axis=-1), jnp.concatenate([eye, eye], axis=-1),
+            jnp.concatenate([jnp.ones((n,), bool), jnp.zeros((n,), bool)]))
+
+
+def _clip_triangles(clip, faces):
+    """Clip-space triangles `(4, 3, F)` of `faces`, near-clipped (`lax.cond`: skipped when not needed)."""
+    p = jnp.moveaxis(clip[faces.T], -1, 0)  # (4, 3, F)
+    needed = jnp.any(p[2] + p[3] < 0)
+    return lax.cond(needed, _clip_near_soa, _no_clipping, p)
 
 
 def clip_near(tri_clip):
@@ -76,92 +145,68 @@ def clip_near(tri_clip):
     **Returns:** `(sub_clip, sub_bary, valid)`: `(F, 2, 3, 4)` clip coordinates of up to two
     sub-triangles per triangle, `(F, 2, 3, 3)` each sub-vertex's barycentric coordinates with
     respect to the original triangle (clip-space weights), and `(F, 2)` bool. A triangle wholly
-    in front keeps its vertices exactly (sub-triangle 0, identity weights).
+    in front keeps its vertices exactly (sub-triangle 0, identity weights); a crossing edge's new
+    vertex is computed from its inside end, so neighbours sharing the edge agree bit for bit.
     """
-    d = tri_clip[..., 2] + tri_clip[..., 3]  # (F, 3) signed distance to the near plane
-    inside = d >= 0
-    eye3 = jnp.eye(3, dtype=tri_clip.dtype)
-    nxt = jnp.array([1, 2, 0])
-    a, b = tri_clip, tri_clip[:, nxt]  # edge k runs from vertex k to vertex k+1
-    da, db = d, d[:, nxt]
-    crosses = inside != inside[:, nxt]
-    # From the inside end to the outside end, whichever order the face lists them in.
-    a_in = inside[..., None]
-    p_in, p_out = jnp.where(a_in, a, b), jnp.where(a_in, b, a)
-    d_in, d_out = jnp.where(inside, da, db), jnp.where(inside, db, da)
-    t = jnp.where(crosses, d_in / jnp.where(crosses, d_in - d_out, 1.0), 0.0)
-    edge_pt = (1 - t)[..., None] * p_in + t[..., None] * p_out  # (F, 3, 4)
-    w_in = jnp.where(a_in, eye3[None], eye3[nxt][None])
-    w_out = jnp.where(a_in, eye3[nxt][None], eye3[None])
-    edge_w = (1 - t)[..., None] * w_in + t[..., None] * w_out  # (F, 3, 3)
-    # Polygon candidates in cyclic order: v0, e01, v1, e12, v2, e20.
-    cand = jnp.stack([a, edge_pt], axis=2).reshape(-1, 6, 4)
-    cand_w = jnp.stack([jnp.broadcast_to(eye3, edge_w.shape), edge_w], axis=2).reshape(-1, 6, 3)
-    keep = jnp.stack([inside, crosses], axis=2).reshape(-1, 6)
-    count = keep.sum(-1)  # 0, 3 or 4
-    rank = jnp.cumsum(keep, axis=-1)
-    # Index of the (k+1)-th kept candidate, k = 0..3.
-    pick = jnp.sum(rank[:, None, :] <= jnp.arange(4)[None, :, None], axis=-1)
-    pick = jnp.minimum(pick, 5)
-    poly = jnp.take_along_axis(cand, pick[..., None], axis=1)  # (F, 4, 4)
-    poly_w = jnp.take_along_axis(cand_w, pick[..., None], axis=1)
-    fan = jnp.array([[0, 1, 2], [0, 2, 3]])
-    sub_clip = poly[:, fan]  # (F, 2, 3, 4)
-    sub_bary = poly_w[:, fan]
-    valid = jnp.stack([count >= 3, count == 4], axis=1)
-    return sub_clip, sub_bary, valid
+    tri_clip = jnp.asarray(tri_clip)
+    n = tri_clip.shape[0]
+    sub, bary, valid = _clip_near_soa(jnp.moveaxis(tri_clip, -1, 0).swapaxes(1, 2))
+    sub = sub.reshape(4, 3, 2, n).transpose(3, 2, 1, 0)
+    bary = bary.reshape(3, 3, 2, n).transpose(3, 2, 0, 1)
+    return sub, bary, valid.reshape(2, n).T
 
 
 # ----------------------------------------------------------------------------- set-up
 
 
-def _screen(clip, width, height):
-    """Clip `(..., 4)` → pixel x, pixel y, NDC z, each `(...)`."""
-    w = clip[..., 3]
-    return ((clip[..., 0] / w) * 0.5 + 0.5) * width, (0.5 - (clip[..., 1] / w) * 0.5) * height, clip[..., 2] / w
+def _screen(sub, width, height):
+    """Clip `(4, ...)` → pixel x, pixel y, NDC z, each `(...)` (w = 0 treated as 1: flagged invalid)."""
+    w = jnp.where(sub[3] == 0, 1.0, sub[3])
+    return (sub[0] / w * 0.5 + 0.5) * width, (0.5 - sub[1] / w * 0.5) * height, sub[2] / w
 
 
-def _edge_value(ax, ay, dx, dy, px, py):
-    """Edge function of the canonical edge `a → a + d` at `p` (the one formula everyone uses)."""
-    return dx * (py - ay) - dy * (px - ax)
+# Columns of the per-triangle coverage table: per edge e (opposite corner e) the canonical
+# start (ax, ay), the direction times the interior sign (gdx, gdy) and the tie flag; then the
+# depth plane z = z0 + zx·(px − x0) + zy·(py − y0).
+_EDGE_COLS = 5
 
 
-def _triangle_setup(sub_clip, valid, width, height):
-    """Per sub-triangle data for coverage and depth (coverage only, not differentiated).
+def _triangle_setup(sub, valid, width, height):
+    """Coverage set-up per sub-triangle (not differentiated).
 
-    **Returns:** a dict of `(S,)`/`(S, 3)` arrays: canonical edges (`ax, ay, dx, dy`), the
-    interior sign `g` and tie flag per edge, the depth plane and the pixel bounding box.
+    **Returns:** `(table, ints)`: `(S, 20)` float coverage table (see `_EDGE_COLS`) and `(S, 4)`
+    int32 `(j0, j1, i0, rows)`: pixel-centre bounding box columns, first row, row count (0 for
+    triangles that draw nothing).
     """
-    x, y, z = _screen(sub_clip, width, height)  # (S, 3)
-    valid = valid & jnp.all(sub_clip[..., 3] > 0, axis=-1) & jnp.all(jnp.isfinite(x) & jnp.isfinite(y), axis=-1)
-    i1, i2 = jnp.array([1, 2, 0]), jnp.array([2, 0, 1])  # edge e runs between vertices e+1, e+2
-    x1, y1, x2, y2 = x[:, i1], y[:, i1], x[:, i2], y[:, i2]
-    first = (x1 < x2) | ((x1 == x2) & (y1 < y2))
-    ax, ay = jnp.where(first, x1, x2), jnp.where(first, y1, y2)
-    dx, dy = jnp.where(first, x2, x1) - ax, jnp.where(first, y2, y1) - ay
-    g = jnp.sign(_edge_value(ax, ay, dx, dy, x, y))  # side of the opposite vertex
-    valid = valid & jnp.all(g != 0, axis=-1)
-    tie_dir = jnp.where(dy != 0, -dy, dx)  # gradient · (δ, δ²)
-    tie = (g * tie_dir) > 0
-    # Depth plane z = z0 + zx·(px − x0) + zy·(py − y0), from vertex 0.
-    ex1, ey1, ex2, ey2 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0], x[:, 2] - x[:, 0], y[:, 2] - y[:, 0]
+    x, y, z = _screen(sub, width, height)  # (3, S)
+    valid = valid & jnp.all(sub[3] > 0, axis=0) & jnp.all(jnp.isfinite(x) & jnp.isfinite(y), axis=0)
+    cols = []
+    for e in range(3):
+        x1, y1, x2, y2 = x[(e + 1) % 3], y[(e + 1) % 3], x[(e + 2) % 3], y[(e + 2) % 3]
+        first = (x1 < x2) | ((x1 == x2) & (y1 < y2))
+        ax, ay = jnp.where(first, x1, x2), jnp.where(first, y1, y2)
+        dx, dy = jnp.where(first, x2, x1) - ax, jnp.where(first, y2, y1) - ay
+        prod_a, prod_b = dx * (y[e] - ay), dy * (x[e] - ax)  # side of the opposite corner
+        g = jnp.where(prod_a > prod_b, 1.0, jnp.where(prod_a < prod_b, -1.0, 0.0)).astype(x.dtype)
+        valid = valid & (g != 0)
+        # A centre on the edge goes where a shift by (δ, δ²) would put it: gradient · (δ, δ²).
+        tie = (g * jnp.where(dy != 0, -dy, dx)) > 0
+        cols += [ax, ay, g * dx, g * dy, tie.astype(x.dtype)]
+    ex1, ey1, ex2, ey2 = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
     area = ex1 * ey2 - ey1 * ex2
     area = jnp.where(area == 0, 1.0, area)
-    dz1, dz2 = z[:, 1] - z[:, 0], z[:, 2] - z[:, 0]
-    zx = (dz1 * ey2 - dz2 * ey1) / area
-    zy = (dz2 * ex1 - dz1 * ex2) / area
-    # Pixel-centre bounding box [j0, j1] × [i0, i1] (centre of column j is j + 0.5).
+    dz1, dz2 = z[1] - z[0], z[2] - z[0]
+    cols += [x[0], y[0], z[0], (dz1 * ey2 - dz2 * ey1) / area, (dz2 * ex1 - dz1 * ex2) / area]
     big = 4.0 * (width + height + 4)
-    xmin, xmax = jnp.clip(x.min(-1), -big, big), jnp.clip(x.max(-1), -big, big)
-    ymin, ymax = jnp.clip(y.min(-1), -big, big), jnp.clip(y.max(-1), -big, big)
+    xmin, xmax = jnp.clip(x.min(0), -big, big), jnp.clip(x.max(0), -big, big)
+    ymin, ymax = jnp.clip(y.min(0), -big, big), jnp.clip(y.max(0), -big, big)
     j0 = jnp.maximum(jnp.ceil(xmin - 0.5), 0).astype(jnp.int32)
     j1 = jnp.minimum(jnp.floor(xmax - 0.5), width - 1).astype(jnp.int32)
     i0 = jnp.maximum(jnp.ceil(ymin - 0.5), 0).astype(jnp.int32)
     i1 = jnp.minimum(jnp.floor(ymax - 0.5), height - 1).astype(jnp.int32)
-    valid = valid & (j1 >= j0) & (i1 >= i0) & (z.min(-1) <= 1)
+    valid = valid & (j1 >= j0) & (i1 >= i0) & (z.min(0) <= 1)
     rows = jnp.where(valid, i1 - i0 + 1, 0)
-    return dict(ax=ax, ay=ay, dx=dx, dy=dy, g=g, tie=tie, x0=x[:, 0], y0=y[:, 0], z0=z[:, 0],
-                zx=zx, zy=zy, j0=j0, j1=j1, i0=i0, rows=rows)
+    return jnp.stack(cols, axis=1), jnp.stack([j0, j1, i0, rows], axis=1)
 
 
 def _expand(counts, budget: int):
@@ -182,93 +227,103 @@ def _expand(counts, budget: int):
     return owner, slot - starts[owner], slot < total, jnp.maximum(total - budget, 0)
 
 
-def _row_spans(s, owner, local, row_ok, method, width):
-    """Per row slot: pixel row, first column and column count (conservative for `spans`)."""
-    row = s["i0"][owner] + local
-    py = row.astype(s["ax"].dtype) + 0.5
-    j0, j1 = s["j0"][owner], s["j1"][owner]
+def _row_spans(table, ints, owner, local, row_ok, method, width):
+    """Per row slot: `(row_table (R, 15), row_ints (R, 2) = (row, first column), count (R,))`.
+
+    The row table holds per edge `(g·dx·(py − ay), g·dy, ax, tie)`, then the depth
+    line `(z at x0, zx, x0)`. Spans are conservative (one pixel of slack each side).
+    """
+    t, k = table[owner], ints[owner]
+    row = k[:, 2] + local
+    py = row.astype(table.dtype) + 0.5
+    j0, j1 = k[:, 0], k[:, 1]
+    lim = 2.0 * width + 4
+    lo, hi = jnp.full(py.shape, -lim, py.dtype), jnp.full(py.shape, lim, py.dtype)
+    cols = []
+    for e in range(3):
+        ax, ay, gdx, gdy, tie = (t[:, _EDGE_COLS * e + c] for c in range(_EDGE_COLS))
+        ga = gdx * (py - ay)
+        cols += [ga, gdy, ax, tie]
+        if method == "spans":  # g·C = ga − g·dy·(px − ax) is zero at px = ax + ga / g·dy
+            cross = jnp.clip(ax + ga / jnp.where(gdy == 0, 1.0, gdy), -lim, lim)
+            lo = jnp.where(gdy < 0, jnp.maximum(lo, cross), lo)
+            hi = jnp.where(gdy > 0, jnp.minimum(hi, cross), hi)
+    x0, y0, z0, zx, zy = (t[:, 15 + c] for c in range(5))
+    cols += [z0 + zy * (py - y0), zx, x0]
     if method == "spans":
-        ax, ay, dx, dy, g = (s[k][owner] for k in ("ax", "ay", "dx", "dy", "g"))
-        r = dx * (py[:, None] - ay)
-        safe = jnp.where(dy == 0, 1.0, dy)
-        cross = jnp.clip(ax + r / safe, -2.0 * width - 4, 2.0 * width + 4)  # where C = 0
-        lower = (g * dy < 0) & (dy != 0)
-        upper = (g * dy > 0) & (dy != 0)
-        lo = jnp.max(jnp.where(lower, cross, -2.0 * width - 4), axis=-1)
-        hi = jnp.min(jnp.where(upper, cross, 2.0 * width + 4), axis=-1)
         j0 = jnp.maximum(j0, (jnp.ceil(lo - 0.5) - 1).astype(jnp.int32))
         j1 = jnp.minimum(j1, (jnp.floor(hi - 0.5) + 1).astype(jnp.int32))
     count = jnp.where(row_ok, jnp.maximum(j1 - j0 + 1, 0), 0)
-    return row, j0, count
+    return jnp.stack(cols, axis=1), jnp.stack([row, j0], axis=1), count
 
 
-def _fragments(s, row, col0, owner_row, local, pix_ok, width, height):
+def _fragments(row_table, row_ints, owner, local, pix_ok, width, height):
     """Per pixel candidate: flat pixel index (`H·W` where not covered) and NDC depth."""
-    t = owner_row
-    px = (col0[t] + local).astype(s["ax"].dtype) + 0.5
-    py = row[t].astype(s["ax"].dtype) + 0.5
-    sub = s["sub_of_row"][t]
-    ax, ay, dx, dy, g, tie = (s[k][sub] for k in ("ax", "ay", "dx", "dy", "g", "tie"))
-    c = _edge_value(ax, ay, dx, dy, px[:, None], py[:, None])
-    inside = jnp.all((g * c > 0) | ((c == 0) & tie), axis=-1)
-    depth = s["z0"][sub] + s["zx"][sub] * (px - s["x0"][sub]) + s["zy"][sub] * (py - s["y0"][sub])
-    inside = inside & pix_ok & (depth <= 1)
-    flat = row[t] * width + col0[t] + local
-    return jnp.where(inside, flat, height * width), depth, sub
+    t, k = row_table[owner], row_ints[owner]
+    col = k[:, 1] + local
+    px = col.astype(t.dtype) + 0.5
+    inside = pix_ok
+    for e in range(3):
+        ga, gdy, ax, tie = (t[:, 4 * e + c] for c in range(4))
+        # g · edge value = g·dx·(py − ay) − g·dy·(px − ax), decided by comparing the two rounded
+        # products (a subtraction could be contracted into an FMA, which is not exactly zero at
+        # vertices); the neighbour sharing the edge compares the same products, negated.
+        gb = gdy * (px - ax)
+        inside = inside & ((ga > gb) | ((ga == gb) & (tie > 0)))
+    depth = t[:, 12] + t[:, 13] * (px - t[:, 14])
+    inside = inside & (depth <= 1)
+    return jnp.where(inside, k[:, 0] * width + col, height * width), depth
 
 
-def _visibility(sub_clip, valid, width, height, method, max_rows, max_fragments):
+def _visibility(sub, valid, width, height, method, max_rows, max_fragments):
     """Sub-triangle index per pixel `(H·W,)` (`S` where none) and the budget overflow."""
-    s = _triangle_setup(sub_clip, valid, width, height)
-    owner, local, row_ok, over_rows = _expand(s["rows"], max_rows)
-    row, col0, count = _row_spans(s, owner, local, row_ok, method, width)
-    s["sub_of_row"] = owner
-    owner_row, local_px, pix_ok, over_px = _expand(count, max_fragments)
-
+    table, ints = _triangle_setup(sub, valid, width, height)
+    owner, local, row_ok, over_rows = _expand(ints[:, 3], max_rows)
+    row_table, row_ints, count = _row_spans(table, ints, owner, local, row_ok, method, width)
+    owner_px, local_px, pix_ok, over_px = _expand(count, max_fragments)
     n_pix = height * width
 
     def candidates(_):
-        return _fragments(s, row, col0, owner_row, local_px, pix_ok, width, height)
+        flat, depth = _fragments(row_table, row_ints, owner_px, local_px, pix_ok, width, height)
+        return flat, depth, owner[owner_px]
 
-    def nothing(_):  # never taken; the data-dependent cond materialises the candidates once,
-        # so both passes below see the same bits (XLA would otherwise recompute them per pass)
-        return (jnp.full((max_fragments,), n_pix, jnp.int32), jnp.zeros((max_fragments,), s["z0"].dtype),
+    def nothing(_):  # never taken: the data-dependent cond materialises the candidates once, so
+        # both passes below see the same bits (XLA would otherwise recompute them per pass)
+        return (jnp.full((max_fragments,), n_pix, jnp.int32), jnp.zeros((max_fragments,), table.dtype),
                 jnp.zeros((max_fragments,), jnp.int32))
 
-    flat, depth, sub = lax.cond(over_px >= 0, candidates, nothing, None)
+    flat, depth, sub_id = lax.cond(over_px >= 0, candidates, nothing, None)
     zbuf = jnp.full((n_pix,), jnp.inf, depth.dtype).at[flat].min(depth, mode="drop")
     at_min = depth <= zbuf[jnp.minimum(flat, n_pix - 1)]
-    n_sub = sub_clip.shape[0]
-    winner = jnp.full((n_pix,), n_sub, jnp.int32).at[jnp.where(at_min, flat, n_pix)].min(
-        sub.astype(jnp.int32), mode="drop")
+    n_sub = sub.shape[-1]
+    winner = jnp.full((n_pix,), n_sub, jnp.int32).at[jnp.where(at_min, flat, n_pix)].min(sub_id, mode="drop")
     return winner, over_rows + over_px
 
 
-def _resolve(winner, sub_clip, sub_bary, sub_face, width, height):
-    """Per pixel: face id, perspective-correct barycentrics (original triangle) and NDC depth."""
-    n_sub = sub_clip.shape[0]
+def _resolve(winner, sub, bary, width, height):
+    """Per pixel: sub-triangle hit, perspective-correct barycentrics (original triangle), NDC depth."""
+    n_sub = sub.shape[-1]
     hit = winner < n_sub
-    k = jnp.where(hit, winner, 0)
+    x, y, z = _screen(sub, width, height)  # (3, S)
+    table = jnp.concatenate([x, y, z, 1 / jnp.where(sub[3] == 0, 1.0, sub[3]), bary.reshape(9, n_sub)], axis=0).T  # (S, 21)
     # Empty pixels see a harmless stand-in triangle (no NaN in values or gradients).
-    stand_in = jnp.array([[-1.0, -1, 0, 1], [3, -1, 0, 1], [-1, 3, 0, 1]], sub_clip.dtype)
-    q = jnp.where(hit[:, None, None], sub_clip[k], stand_in)  # (P, 3, 4)
-    x, y, z = _screen(q, width, height)
+    stand_in = jnp.array([0, 2, 0, 0, 0, 2, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 0, 0, 0, 1], table.dtype)
+    t = jnp.where(hit[:, None], table[jnp.where(hit, winner, 0)], stand_in)
     flat = jnp.arange(height * width)
-    px = (flat % width).astype(x.dtype) + 0.5
-    py = (flat // width).astype(x.dtype) + 0.5
-    rx, ry = x - px[:, None], y - py[:, None]
-    i1, i2 = jnp.array([1, 2, 0]), jnp.array([2, 0, 1])
-    lam = rx[:, i1] * ry[:, i2] - ry[:, i1] * rx[:, i2]  # twice the signed sub-areas
-    total = jnp.sum(lam, axis=-1, keepdims=True)
-    lam = lam / jnp.where(total == 0, 1.0, total)
-    persp = lam / q[..., 3]
-    persp = persp / jnp.sum(persp, axis=-1, keepdims=True)
-    bary = jnp.einsum("pk,pki->pi", persp, sub_bary[k])
-    depth = jnp.sum(lam * z, axis=-1)
-    face = jnp.where(hit, sub_face[k], -1)
-    bary = jnp.where(hit[:, None], bary, 0.0)
-    depth = jnp.where(hit, depth, jnp.inf)
-    return face.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
+    px = (flat % width).astype(t.dtype) + 0.5
+    py = (flat // width).astype(t.dtype) + 0.5
+    rx, ry = [t[:, k] - px for k in range(3)], [t[:, 3 + k] - py for k in range(3)]
+    lam = [rx[(k + 1) % 3] * ry[(k + 2) % 3] - ry[(k + 1) % 3] * rx[(k + 2) % 3] for k in range(3)]
+    total = lam[0] + lam[1] + lam[2]
+    total = jnp.where(total == 0, 1.0, total)
+    lam = [v / total for v in lam]
+    persp = [lam[k] * t[:, 9 + k] for k in range(3)]
+    norm = persp[0] + persp[1] + persp[2]
+    persp = [v / norm for v in persp]
+    # bary table column 12 + 3·k + m: corner k's weight of original vertex m.
+    out = jnp.stack([sum(persp[k] * t[:, 12 + 3 * k + m] for k in range(3)) for m in range(3)], axis=-1)
+    depth = lam[0] * t[:, 6] + lam[1] * t[:, 7] + lam[2] * t[:, 8]
+    return hit, jnp.where(hit[:, None], out, 0.0), jnp.where(hit, depth, jnp.inf)
 
 
 def default_budgets(num_faces: int, width: int, height: int) -> tuple[int, int]:
@@ -306,14 +361,11 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     rows_default, frag_default = default_budgets(faces.shape[0], width, height)
     max_rows = rows_default if max_rows is None else max_rows
     max_fragments = frag_default if max_fragments is None else max_fragments
-    sub_clip, sub_bary, valid = clip_near(clip[faces])
-    n_face = faces.shape[0]
-    sub_clip = sub_clip.reshape(2 * n_face, 3, 4)
-    sub_bary = sub_bary.reshape(2 * n_face, 3, 3)
-    sub_face = jnp.repeat(jnp.arange(n_face, dtype=jnp.int32), 2)
-    winner, overflow = _visibility(lax.stop_gradient(sub_clip), valid.reshape(-1), width, height,
-                                   method, max_rows, max_fragments)
-    face, bary, depth = _resolve(winner, sub_clip, sub_bary, sub_face, width, height)
+    sub, bary, valid = _clip_triangles(clip, faces)
+    winner, overflow = _visibility(lax.stop_gradient(sub), valid, width, height, method, max_rows, max_fragments)
+    hit, bary, depth = _resolve(winner, sub, bary, width, height)
+    face = jnp.where(hit, winner % faces.shape[0], -1)
+    face, bary, depth = face.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
     return Fragments(face, bary, depth, overflow.astype(jnp.int32))
 
 
@@ -339,16 +391,16 @@ def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_row
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _rows_needed(clip, faces, *, width, height):
-    sub_clip, _, valid = clip_near(clip[faces])
-    return jnp.sum(_triangle_setup(sub_clip.reshape(-1, 3, 4), valid.reshape(-1), width, height)["rows"])
+    sub, _, valid = _clip_triangles(clip, faces)
+    return jnp.sum(_triangle_setup(sub, valid, width, height)[1][:, 3])
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows"))
 def _fragments_needed(clip, faces, *, width, height, method, max_rows):
-    sub_clip, _, valid = clip_near(clip[faces])
-    s = _triangle_setup(sub_clip.reshape(-1, 3, 4), valid.reshape(-1), width, height)
-    owner, local, row_ok, _ = _expand(s["rows"], max_rows)
-    return jnp.sum(_row_spans(s, owner, local, row_ok, method, width)[2])
+    sub, _, valid = _clip_triangles(clip, faces)
+    table, ints = _triangle_setup(sub, valid, width, height)
+    owner, local, row_ok, _ = _expand(ints[:, 3], max_rows)
+    return jnp.sum(_row_spans(table, ints, owner, local, row_ok, method, width)[2])
 
 
 def work_needed(clip, faces, *, width: int, height: int, method: str = "spans") -> tuple[int, int]:
@@ -376,6 +428,7 @@ def interpolate(attributes, faces, fragments: Fragments) -> jnp.ndarray:
     attributes = jnp.asarray(attributes)
     faces = jnp.asarray(faces, jnp.int32)
     tri = fragments.triangle_id
-    corners = attributes[faces[jnp.maximum(tri, 0)]]  # (H, W, 3, C)
-    out = jnp.einsum("hwk,hwkc->hwc", fragments.barycentrics, corners)
+    corners = faces[jnp.maximum(tri, 0)]  # (H, W, 3)
+    b = fragments.barycentrics
+    out = sum(b[..., k, None] * attributes[corners[..., k]] for k in range(3))
     return jnp.where((tri >= 0)[..., None], out, 0.0)

@@ -108,8 +108,9 @@ def _jittered_grid(n, lo, hi, rng, jitter, snap=False):
     return pts, render.grid_faces(n)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("snap", [False, True])
-def test_grid_mesh_is_watertight(snap):
+def test_grid_mesh_is_watertight(snap, dtype):
     w = h = 40
     rng = np.random.default_rng(5)
     lo, hi = 4.0, 36.0
@@ -121,7 +122,7 @@ def test_grid_mesh_is_watertight(snap):
     faces = faces[rng.permutation(len(faces))]
     flip = rng.random(len(faces)) < 0.5
     faces[flip] = faces[flip][:, ::-1]
-    clip = _pixel_clip(pts, width=w, height=h)
+    clip = _pixel_clip(pts, width=w, height=h).astype(dtype)
     count = np.asarray(_coverage_count(clip, faces, width=w, height=h))
     px, py = _centres(w, h)
     strictly_inside = (px > lo) & (px < hi) & (py > lo) & (py < hi)
@@ -130,7 +131,8 @@ def test_grid_mesh_is_watertight(snap):
     assert np.all(count[(px < lo) | (px > hi) | (py < lo) | (py > hi)] == 0)
 
 
-def test_fan_around_a_pixel_centre_is_watertight():
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_fan_around_a_pixel_centre_is_watertight(dtype):
     # 12 triangles meeting at a vertex exactly on a pixel centre: covered by exactly one.
     w = h = 24
     c = np.array([12.5, 12.5])
@@ -139,7 +141,8 @@ def test_fan_around_a_pixel_centre_is_watertight():
     ring[::3] = np.round(ring[::3]) + 0.5  # some spokes through further centres
     pts = np.concatenate([c[None], ring])
     faces = np.array([[0, 1 + k, 1 + (k + 1) % 12] for k in range(12)])
-    count = np.asarray(_coverage_count(_pixel_clip(pts, width=w, height=h), faces, width=w, height=h))
+    clip = _pixel_clip(pts, width=w, height=h).astype(dtype)
+    count = np.asarray(_coverage_count(clip, faces, width=w, height=h))
     assert count.max() == 1 and count[12, 12] == 1
     assert np.all(count[9:16, 9:16] == 1)
 
