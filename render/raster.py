@@ -132,7 +132,8 @@ def _no_clipping(p):
 
 def _clip_triangles(clip, faces):
     """Clip-space triangles `(4, 3, F)` of `faces`, near-clipped (`lax.cond`: skipped when not needed)."""
-    p = jnp.moveaxis(clip[faces.T], -1, 0)  # (4, 3, F)
+    comps = clip.T  # (4, V): gather single columns (row gathers are slow on XLA CPU)
+    p = jnp.stack([jnp.stack([comps[c][faces[:, k]] for k in range(3)]) for c in range(4)])  # (4, 3, F)
     needed = jnp.any(p[2] + p[3] < 0)
     return lax.cond(needed, _clip_near_soa, _no_clipping, p)
 
@@ -165,48 +166,71 @@ def _screen(sub, width, height):
     return (sub[0] / w * 0.5 + 0.5) * width, (0.5 - sub[1] / w * 0.5) * height, sub[2] / w
 
 
-# Columns of the per-triangle coverage table: per edge e (opposite corner e) the canonical
-# start (ax, ay), the direction times the interior sign (gdx, gdy) and the tie flag; then the
-# depth plane z = z0 + zx·(px − x0) + zy·(py − y0).
-_EDGE_COLS = 5
+def _min3(a):
+    """Min over the 3 corners of `(3, S)` (elementwise: an XLA CPU reduction over the leading axis is ~30× slower)."""
+    return jnp.minimum(jnp.minimum(a[0], a[1]), a[2])
+
+
+def _max3(a):
+    """Max over the 3 corners of `(3, S)`."""
+    return jnp.maximum(jnp.maximum(a[0], a[1]), a[2])
 
 
 def _triangle_setup(sub, valid, width, height):
     """Coverage set-up per sub-triangle (not differentiated).
 
-    **Returns:** `(table, ints)`: `(S, 20)` float coverage table (see `_EDGE_COLS`) and `(S, 4)`
-    int32 `(j0, j1, i0, rows)`: pixel-centre bounding box columns, first row, row count (0 for
-    triangles that draw nothing).
+    **Returns:** a dict of `(S,)` arrays (structure of arrays: XLA CPU gathers single columns
+    far faster than rows of a table): per edge `e` (opposite corner e) its canonical start
+    `ax{e}, ay{e}`, direction times interior sign `gdx{e}, gdy{e}`, tie flag `tie{e}`; the depth
+    plane `z = z0 + zx·(px − x0) + zy·(py − y0)`; int32 pixel-centre bounding box `j0, j1`,
+    first row `i0` and row count `rows` (0 for triangles that draw nothing).
     """
-    x, y, z = _screen(sub, width, height)  # (3, S)
-    valid = valid & jnp.all(sub[3] > 0, axis=0) & jnp.all(jnp.isfinite(x) & jnp.isfinite(y), axis=0)
-    cols = []
+    always = jnp.sum(valid) >= 0
+    # Each stage is materialised once (`_once`): XLA would recompute shared terms per output.
+    x, y, z = _once(always, lambda q: jnp.stack(_screen(q, width, height)), sub)  # (3, S) each
+    for k in range(3):
+        valid = valid & (sub[3, k] > 0) & jnp.isfinite(x[k]) & jnp.isfinite(y[k])
+
+    def canonical_edges(x, y):
+        edges = []
+        for e in range(3):
+            x1, y1, x2, y2 = x[(e + 1) % 3], y[(e + 1) % 3], x[(e + 2) % 3], y[(e + 2) % 3]
+            first = (x1 < x2) | ((x1 == x2) & (y1 < y2))
+            ax, ay = jnp.where(first, x1, x2), jnp.where(first, y1, y2)
+            dx, dy = jnp.where(first, x2, x1) - ax, jnp.where(first, y2, y1) - ay
+            edges.append(jnp.stack([ax, ay, dx, dy]))
+        return jnp.stack(edges)  # (3 edges, 4, S)
+
+    edges = _once(always, canonical_edges, x, y)
+    out = {}
     for e in range(3):
-        x1, y1, x2, y2 = x[(e + 1) % 3], y[(e + 1) % 3], x[(e + 2) % 3], y[(e + 2) % 3]
-        first = (x1 < x2) | ((x1 == x2) & (y1 < y2))
-        ax, ay = jnp.where(first, x1, x2), jnp.where(first, y1, y2)
-        dx, dy = jnp.where(first, x2, x1) - ax, jnp.where(first, y2, y1) - ay
+        ax, ay, dx, dy = edges[e]
         prod_a, prod_b = dx * (y[e] - ay), dy * (x[e] - ax)  # side of the opposite corner
         g = jnp.where(prod_a > prod_b, 1.0, jnp.where(prod_a < prod_b, -1.0, 0.0)).astype(x.dtype)
         valid = valid & (g != 0)
         # A centre on the edge goes where a shift by (δ, δ²) would put it: gradient · (δ, δ²).
         tie = (g * jnp.where(dy != 0, -dy, dx)) > 0
-        cols += [ax, ay, g * dx, g * dy, tie.astype(x.dtype)]
+        out.update({f"ax{e}": ax, f"ay{e}": ay, f"gdx{e}": g * dx, f"gdy{e}": g * dy, f"tie{e}": tie})
     ex1, ey1, ex2, ey2 = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
     area = ex1 * ey2 - ey1 * ex2
     area = jnp.where(area == 0, 1.0, area)
     dz1, dz2 = z[1] - z[0], z[2] - z[0]
-    cols += [x[0], y[0], z[0], (dz1 * ey2 - dz2 * ey1) / area, (dz2 * ex1 - dz1 * ex2) / area]
+    out.update(x0=x[0], y0=y[0], z0=z[0], zx=(dz1 * ey2 - dz2 * ey1) / area, zy=(dz2 * ex1 - dz1 * ex2) / area)
     big = 4.0 * (width + height + 4)
-    xmin, xmax = jnp.clip(x.min(0), -big, big), jnp.clip(x.max(0), -big, big)
-    ymin, ymax = jnp.clip(y.min(0), -big, big), jnp.clip(y.max(0), -big, big)
+    xmin, xmax = jnp.clip(_min3(x), -big, big), jnp.clip(_max3(x), -big, big)
+    ymin, ymax = jnp.clip(_min3(y), -big, big), jnp.clip(_max3(y), -big, big)
     j0 = jnp.maximum(jnp.ceil(xmin - 0.5), 0).astype(jnp.int32)
     j1 = jnp.minimum(jnp.floor(xmax - 0.5), width - 1).astype(jnp.int32)
     i0 = jnp.maximum(jnp.ceil(ymin - 0.5), 0).astype(jnp.int32)
     i1 = jnp.minimum(jnp.floor(ymax - 0.5), height - 1).astype(jnp.int32)
-    valid = valid & (j1 >= j0) & (i1 >= i0) & (z.min(0) <= 1)
-    rows = jnp.where(valid, i1 - i0 + 1, 0)
-    return jnp.stack(cols, axis=1), jnp.stack([j0, j1, i0, rows], axis=1)
+    valid = valid & (j1 >= j0) & (i1 >= i0) & (_min3(z) <= 1)
+    out.update(j0=j0, j1=j1, i0=i0, rows=jnp.where(valid, i1 - i0 + 1, 0))
+    return _once(always, lambda o: o, out)
+
+
+def _scan(op, x):
+    """Inclusive prefix `op` along a 1-D array (an associative scan: ~4× faster than cumsum here)."""
+    return lax.associative_scan(op, x)
 
 
 def _expand(counts, budget: int):
@@ -216,83 +240,91 @@ def _expand(counts, budget: int):
     slot's index within the item, whether the slot is used, and `()` the slots that did not fit.
     """
     counts = counts.astype(jnp.int32)
-    ends = jnp.cumsum(counts)
+    ends = _scan(jnp.add, counts)
     starts = ends - counts
     total = ends[-1]
     start_slot = jnp.where(counts > 0, starts, budget)  # out of range: dropped
     item = jnp.arange(counts.shape[0], dtype=jnp.int32)
     owner = jnp.full((budget,), -1, jnp.int32).at[start_slot].max(item, mode="drop")
-    owner = jnp.maximum(lax.cummax(owner), 0)
+    owner = jnp.maximum(_scan(jnp.maximum, owner), 0)
     slot = jnp.arange(budget, dtype=jnp.int32)
     return owner, slot - starts[owner], slot < total, jnp.maximum(total - budget, 0)
 
 
-def _row_spans(table, ints, owner, local, row_ok, method, width):
-    """Per row slot: `(row_table (R, 15), row_ints (R, 2) = (row, first column), count (R,))`.
+def _row_spans(tri, owner, local, row_ok, method, width):
+    """Per row slot: a dict of `(R,)` arrays for the pixel stage, and the pixel count per row.
 
-    The row table holds per edge `(g·dx·(py − ay), g·dy, ax, tie)`, then the depth
-    line `(z at x0, zx, x0)`. Spans are conservative (one pixel of slack each side).
+    Per edge `ga{e} = g·dx·(py − ay)`, `gdy{e}`, `ax{e}`, `tie{e}`; the depth line
+    `z = zrow + zx·(px − x0)`; int32 `row` and first column `col0`. Spans (`method="spans"`) are
+    conservative: one pixel of slack each side of the row's exact interval.
     """
-    t, k = table[owner], ints[owner]
-    row = k[:, 2] + local
-    py = row.astype(table.dtype) + 0.5
-    j0, j1 = k[:, 0], k[:, 1]
+    row = tri["i0"][owner] + local
+    py = row.astype(tri["x0"].dtype) + 0.5
+    j0, j1 = tri["j0"][owner], tri["j1"][owner]
     lim = 2.0 * width + 4
     lo, hi = jnp.full(py.shape, -lim, py.dtype), jnp.full(py.shape, lim, py.dtype)
-    cols = []
+    out = {}
     for e in range(3):
-        ax, ay, gdx, gdy, tie = (t[:, _EDGE_COLS * e + c] for c in range(_EDGE_COLS))
+        ax, ay, gdx, gdy = (tri[f"{k}{e}"][owner] for k in ("ax", "ay", "gdx", "gdy"))
         ga = gdx * (py - ay)
-        cols += [ga, gdy, ax, tie]
+        out.update({f"ga{e}": ga, f"gdy{e}": gdy, f"ax{e}": ax, f"tie{e}": tri[f"tie{e}"][owner]})
         if method == "spans":  # g·C = ga − g·dy·(px − ax) is zero at px = ax + ga / g·dy
             cross = jnp.clip(ax + ga / jnp.where(gdy == 0, 1.0, gdy), -lim, lim)
             lo = jnp.where(gdy < 0, jnp.maximum(lo, cross), lo)
             hi = jnp.where(gdy > 0, jnp.minimum(hi, cross), hi)
-    x0, y0, z0, zx, zy = (t[:, 15 + c] for c in range(5))
-    cols += [z0 + zy * (py - y0), zx, x0]
+    x0, y0 = tri["x0"][owner], tri["y0"][owner]
+    out.update(zrow=tri["z0"][owner] + tri["zy"][owner] * (py - y0), zx=tri["zx"][owner], x0=x0)
     if method == "spans":
         j0 = jnp.maximum(j0, (jnp.ceil(lo - 0.5) - 1).astype(jnp.int32))
         j1 = jnp.minimum(j1, (jnp.floor(hi - 0.5) + 1).astype(jnp.int32))
-    count = jnp.where(row_ok, jnp.maximum(j1 - j0 + 1, 0), 0)
-    return jnp.stack(cols, axis=1), jnp.stack([row, j0], axis=1), count
+    out.update(row=row, col0=j0)
+    return out, jnp.where(row_ok, jnp.maximum(j1 - j0 + 1, 0), 0)
 
 
-def _fragments(row_table, row_ints, owner, local, pix_ok, width, height):
+def _fragments(rows, owner, local, pix_ok, width, height):
     """Per pixel candidate: flat pixel index (`H·W` where not covered) and NDC depth."""
-    t, k = row_table[owner], row_ints[owner]
-    col = k[:, 1] + local
-    px = col.astype(t.dtype) + 0.5
+    col = rows["col0"][owner] + local
+    px = col.astype(rows["x0"].dtype) + 0.5
     inside = pix_ok
     for e in range(3):
-        ga, gdy, ax, tie = (t[:, 4 * e + c] for c in range(4))
         # g · edge value = g·dx·(py − ay) − g·dy·(px − ax), decided by comparing the two rounded
         # products (a subtraction could be contracted into an FMA, which is not exactly zero at
         # vertices); the neighbour sharing the edge compares the same products, negated.
-        gb = gdy * (px - ax)
-        inside = inside & ((ga > gb) | ((ga == gb) & (tie > 0)))
-    depth = t[:, 12] + t[:, 13] * (px - t[:, 14])
+        ga, gb = rows[f"ga{e}"][owner], rows[f"gdy{e}"][owner] * (px - rows[f"ax{e}"][owner])
+        inside = inside & ((ga > gb) | ((ga == gb) & rows[f"tie{e}"][owner]))
+    depth = rows["zrow"][owner] + rows["zx"][owner] * (px - rows["x0"][owner])
     inside = inside & (depth <= 1)
-    return jnp.where(inside, k[:, 0] * width + col, height * width), depth
+    return jnp.where(inside, rows["row"][owner] * width + col, height * width), depth
+
+
+def _once(pred, fn, *args):
+    """`fn(*args)`, computed once into buffers: `pred` must be a data-dependent scalar that is true.
+
+    XLA CPU copies cheap elementwise producers into every consumer fusion (a gather per column
+    would recompute the whole set-up at every gathered index, and copies may round differently);
+    a conditional's result is a materialised buffer. The other branch (zeros) is never taken.
+    """
+    shapes = jax.eval_shape(fn, *args)
+    zeros = lambda _: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    return lax.cond(pred, lambda a: fn(*a), zeros, args)
 
 
 def _visibility(sub, valid, width, height, method, max_rows, max_fragments):
     """Sub-triangle index per pixel `(H·W,)` (`S` where none) and the budget overflow."""
-    table, ints = _triangle_setup(sub, valid, width, height)
-    owner, local, row_ok, over_rows = _expand(ints[:, 3], max_rows)
-    row_table, row_ints, count = _row_spans(table, ints, owner, local, row_ok, method, width)
+    always = jnp.sum(valid) >= 0
+    tri = _triangle_setup(sub, valid, width, height)
+    owner, local, row_ok, over_rows = _expand(tri["rows"], max_rows)
+    rows, count = _once(always, functools.partial(_row_spans, method=method, width=width), tri, owner, local,
+                        row_ok)
     owner_px, local_px, pix_ok, over_px = _expand(count, max_fragments)
     n_pix = height * width
 
-    def candidates(_):
-        flat, depth = _fragments(row_table, row_ints, owner_px, local_px, pix_ok, width, height)
+    def candidates(rows, owner, owner_px, local_px, pix_ok):
+        flat, depth = _fragments(rows, owner_px, local_px, pix_ok, width, height)
         return flat, depth, owner[owner_px]
 
-    def nothing(_):  # never taken: the data-dependent cond materialises the candidates once, so
-        # both passes below see the same bits (XLA would otherwise recompute them per pass)
-        return (jnp.full((max_fragments,), n_pix, jnp.int32), jnp.zeros((max_fragments,), table.dtype),
-                jnp.zeros((max_fragments,), jnp.int32))
-
-    flat, depth, sub_id = lax.cond(over_px >= 0, candidates, nothing, None)
+    # Materialised once, so both passes below see the same bits.
+    flat, depth, sub_id = _once(always, candidates, rows, owner, owner_px, local_px, pix_ok)
     zbuf = jnp.full((n_pix,), jnp.inf, depth.dtype).at[flat].min(depth, mode="drop")
     at_min = depth <= zbuf[jnp.minimum(flat, n_pix - 1)]
     n_sub = sub.shape[-1]
@@ -305,24 +337,26 @@ def _resolve(winner, sub, bary, width, height):
     n_sub = sub.shape[-1]
     hit = winner < n_sub
     x, y, z = _screen(sub, width, height)  # (3, S)
-    table = jnp.concatenate([x, y, z, 1 / jnp.where(sub[3] == 0, 1.0, sub[3]), bary.reshape(9, n_sub)], axis=0).T  # (S, 21)
+    cols = [x, y, z, 1 / jnp.where(sub[3] == 0, 1.0, sub[3]), bary.reshape(9, n_sub)]
+    table = jnp.concatenate(cols, axis=0)  # (21, S): x, y, z, 1/w per corner, then weights
     # Empty pixels see a harmless stand-in triangle (no NaN in values or gradients).
-    stand_in = jnp.array([0, 2, 0, 0, 0, 2, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 0, 0, 0, 1], table.dtype)
-    t = jnp.where(hit[:, None], table[jnp.where(hit, winner, 0)], stand_in)
+    stand_in = [0, 2, 0, 0, 0, 2, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 0, 0, 0, 1]
+    k = jnp.where(hit, winner, 0)
+    t = [jnp.where(hit, table[c][k], v) for c, v in enumerate(stand_in)]
     flat = jnp.arange(height * width)
-    px = (flat % width).astype(t.dtype) + 0.5
-    py = (flat // width).astype(t.dtype) + 0.5
-    rx, ry = [t[:, k] - px for k in range(3)], [t[:, 3 + k] - py for k in range(3)]
+    px = (flat % width).astype(table.dtype) + 0.5
+    py = (flat // width).astype(table.dtype) + 0.5
+    rx, ry = [t[k] - px for k in range(3)], [t[3 + k] - py for k in range(3)]
     lam = [rx[(k + 1) % 3] * ry[(k + 2) % 3] - ry[(k + 1) % 3] * rx[(k + 2) % 3] for k in range(3)]
     total = lam[0] + lam[1] + lam[2]
     total = jnp.where(total == 0, 1.0, total)
     lam = [v / total for v in lam]
-    persp = [lam[k] * t[:, 9 + k] for k in range(3)]
+    persp = [lam[k] * t[9 + k] for k in range(3)]
     norm = persp[0] + persp[1] + persp[2]
     persp = [v / norm for v in persp]
     # bary table column 12 + 3·k + m: corner k's weight of original vertex m.
-    out = jnp.stack([sum(persp[k] * t[:, 12 + 3 * k + m] for k in range(3)) for m in range(3)], axis=-1)
-    depth = lam[0] * t[:, 6] + lam[1] * t[:, 7] + lam[2] * t[:, 8]
+    out = jnp.stack([sum(persp[k] * t[12 + 3 * k + m] for k in range(3)) for m in range(3)], axis=-1)
+    depth = lam[0] * t[6] + lam[1] * t[7] + lam[2] * t[8]
     return hit, jnp.where(hit[:, None], out, 0.0), jnp.where(hit, depth, jnp.inf)
 
 
@@ -392,15 +426,15 @@ def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_row
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _rows_needed(clip, faces, *, width, height):
     sub, _, valid = _clip_triangles(clip, faces)
-    return jnp.sum(_triangle_setup(sub, valid, width, height)[1][:, 3])
+    return jnp.sum(_triangle_setup(sub, valid, width, height)["rows"])
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows"))
 def _fragments_needed(clip, faces, *, width, height, method, max_rows):
     sub, _, valid = _clip_triangles(clip, faces)
-    table, ints = _triangle_setup(sub, valid, width, height)
-    owner, local, row_ok, _ = _expand(ints[:, 3], max_rows)
-    return jnp.sum(_row_spans(table, ints, owner, local, row_ok, method, width)[2])
+    tri = _triangle_setup(sub, valid, width, height)
+    owner, local, row_ok, _ = _expand(tri["rows"], max_rows)
+    return jnp.sum(_row_spans(tri, owner, local, row_ok, method, width)[1])
 
 
 def work_needed(clip, faces, *, width: int, height: int, method: str = "spans") -> tuple[int, int]:
