@@ -12,14 +12,20 @@ of the water mesh (`surface.corner_slopes`):
    `scene.intersect`) or by marching against the environment map (`method="march"`,
    `scene.march`); the hit's light-space chart gives the corner's `(u, v)`.
 
-Each water cell carries the flux entering through it (its beam cross-section, the cell
-projected along the sun onto `y = 0`, times the mean corner weight) and deposits it over its
-footprint, the rectangle of its four corners' `(u, v)`, with `footprint.box_splat` into the
-map of **one receiver: the majority of its four corners' receivers** (ties go to the lowest
-receiver index). A cell is never split: flux is conserved exactly, and the shadow edge is
-resolved at the water mesh's resolution. Since every receiver shares the light-space chart,
-flat water with no occluder gives exactly 1 in every lit texel of every receiver, 0 behind
-an occluder, and waves bend the light around it: the shadows move with the waves.
+Each water cell carries the flux entering through it (its beam cross-section: the cell
+projected along the sun onto `y = 0`) and deposits it over its footprint, the rectangle of
+its four corners' `(u, v)`, with `footprint.box_splat`. The pool's floor and four walls are
+splatted together into one map and then split by their light-space domains
+(`light.pool_domains`): every light line meets the convex pool box once, so the domains tile
+the chart, and a footprint across the floor–wall edge is divided by area, exactly as
+`floor_caustics` clips at the floor's edge. **A cell whose corners hit different objects (or
+the pool and an object) is split by corners**: each corner's quarter of the cell's flux
+(times that corner's weight) goes to what that corner hit, over the cell's one footprint (the
+chart is continuous across receivers). One `box_splat` for the pool and one per object.
+Flux is conserved exactly; silhouettes are resolved to a quarter cell, antialiased. Since
+every receiver shares the light-space chart, flat water with no occluder gives exactly 1 in
+every lit texel of every receiver and 0 behind an occluder, and waves bend the light around
+it: the shadows move with the waves.
 
 Maps are `(K, R, R)` (K receivers, `Scene.receiver_names()`), each texel the flux reaching
 that receiver in that texel divided by what the flat-water beam delivers per texel.
@@ -42,7 +48,7 @@ from ..optics import DEFAULT_IOR, check_ior, check_light_dir, flat_transmittance
 from ..surface import check_lit_surface, corner_slopes, normal_components
 from .environment import EnvironmentMap, _environment, above_water, sky_distance
 from .intersect import intersect
-from .light import light_frame, ray_chart, to_pixels
+from .light import light_frame, pool_domains, ray_chart, to_pixels
 from .march import march
 
 METHODS = ("exact", "march")
@@ -63,14 +69,15 @@ def _corner_rays(height, frame, ior, fresnel: bool):
     return (x, h, z), t, trans, (ex, ez)
 
 
-def _majority(receiver):
-    """Per cell of an `(N+1, N+1)` corner lattice of receiver ids: the most frequent of its four
-    corners' ids (ties: the lowest), `(N, N)`."""
-    c = jnp.stack([receiver[:-1, :-1], receiver[:-1, 1:], receiver[1:, :-1], receiver[1:, 1:]])
-    counts = jnp.sum(c[:, None] == c[None, :], axis=1)  # (4, N, N)
-    big = 1 << 20
-    score = counts * big - c
-    return jnp.take_along_axis(c, jnp.argmax(score, axis=0)[None], axis=0)[0]
+def _group_flux(receiver, weight, entry, scene):
+    """Each cell's flux per splat group, `(G, N, N)`: the cell's entry area times the mean of
+    its four corners' weights, each corner's quarter credited to the group of the receiver it
+    hit. Groups: the pool (floor and walls together: their light-space domains are disjoint,
+    `light.pool_domains` splits them) if present, then each object."""
+    offset = scene.object_offset
+    group = jnp.where(receiver < offset, jnp.where(receiver >= 0, 0, -1), receiver - offset + (1 if scene.pool else 0))
+    count = (1 if scene.pool else 0) + scene.n_receivers - offset
+    return jnp.stack([entry * _floor._cell_mean(jnp.where(group == g, weight, 0.0)) for g in range(count)])
 
 
 def _corner_hits(height, scene, light, ior, env, fresnel: bool, method: str, steps, refine):
@@ -98,20 +105,20 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
                refine: int):
     """Traced core for one scalar `ior`: `(maps (K, R, R), entering flux, landed flux (K,))`,
     fluxes in world areas of flat-water-equivalent irradiance."""
-    k = scene.n_receivers
     r = resolution
     valid = (scene.depth > 0) & (height[0, 0] == height[0, 0])
 
     def fields(h, s, l, i, e):
         u, v, receiver, weight, entry = _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
         px, pz = to_pixels(u, v, r)
-        cell = _majority(receiver)
-        return px, pz, cell, entry * _floor._cell_mean(weight) / grid.spacing(r) ** 2, entry
+        return px, pz, _group_flux(receiver, weight, entry, s) / grid.spacing(r) ** 2
 
-    px, pz, cell, flux, entry = _floor._materialized(fields, valid, height, scene, light, ior, env)
+    px, pz, flux = _floor._materialized(fields, valid, height, scene, light, ior, env)
     taps = -(-r // height.shape[-1]) + 2
-    masks = (cell[None] == jnp.arange(k, dtype=cell.dtype)[:, None, None])
-    maps = jax.vmap(lambda m: box_splat(px, pz, jnp.where(m, flux, 0.0), r, taps, valid=valid))(masks)
+    maps = jax.vmap(lambda f: box_splat(px, pz, f, r, taps, valid=valid))(flux)
+    if scene.pool:
+        frame = light_frame(light, ior) if env is None else env.frame
+        maps = jnp.concatenate([maps[0][None] * pool_domains(frame, scene.depth, r), maps[1:]])
     pixel_area = grid.spacing(r) ** 2
     return maps, jnp.sum(flux) * pixel_area, jnp.sum(maps, axis=(1, 2)) * pixel_area
 

@@ -63,7 +63,7 @@ def box_walls(origin, direction, half=1.0):
     for k in (0, 2):
         o, d = origin[k], direction[k]
         plus = d > 0
-        moving = d != 0
+        moving = jnp.abs(d) > 1e-12  # (rounding noise in a ray along a wall is not "moving")
         target = jnp.where(plus, half, -half)
         s = jnp.where(moving, (target - o) / jnp.where(moving, d, 1.0), FAR)
         out += [jnp.where(s >= 0, s, FAR), plus.astype(jnp.int32)]

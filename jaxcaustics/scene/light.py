@@ -85,3 +85,33 @@ def to_pixels(u, v, resolution: int):
     """Light-space `(u, v)` in texel units: texel `(i, j)`'s centre is at `(j, i)`."""
     pixel = grid.spacing(resolution)
     return (u + 1.0) / pixel - 0.5, (v + 1.0) / pixel - 0.5
+
+
+def _overlap(center, half, lo, hi):
+    """Length of `[center ± half] ∩ [lo, hi]` over `2·half`."""
+    return jnp.clip(jnp.minimum(center + half, hi) - jnp.maximum(center - half, lo), 0.0, None) / (2 * half)
+
+
+def pool_domains(frame: LightFrame, depth, resolution: int):
+    """Where each of the pool's receivers lies in light space: `(5, R, R)` texel fractions
+    (floor, walls `x = −1, +1`, `z = −1, +1`) that sum to 1 over the pool square.
+
+    Every light line from the entry square meets the inside of the (convex) pool box exactly
+    once, so the five receivers' chart domains tile the square: the floor's is the floor square
+    shifted by `depth·(t0_x, t0_z)/t0_y` (texel fractions exact, box-filtered), the walls'
+    the sheared bands around it (each texel's remainder goes to the wall its centre's light
+    line meets). A floor relief moves the floor's domain edge by `relief·t0_x/t0_y`; it is
+    ignored here (the flat floor `y = −depth` is used).
+    """
+    from .intersect import box_walls
+
+    u, v = texel_centers(resolution, frame.t0[1].dtype)
+    half = 0.5 * grid.spacing(resolution)
+    a = frame.t0[0] / frame.t0[1]
+    b = frame.t0[2] / frame.t0[1]
+    floor = _overlap(u, half, -1.0 + depth * a, 1.0 + depth * a) * _overlap(v, half, -1.0 + depth * b, 1.0 + depth * b)
+    zero = jnp.zeros_like(u)
+    sx, wx, sz, wz = box_walls((u, zero, v), tuple(zero + c for c in frame.t0))
+    wall = jnp.where(sx <= sz, 1 + wx, 3 + wz)
+    rest = 1.0 - floor
+    return jnp.stack([floor] + [jnp.where(wall == k, rest, 0.0) for k in range(1, 5)])
