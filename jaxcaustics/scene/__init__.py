@@ -15,3 +15,4 @@ from .environment import EnvironmentMap as EnvironmentMap
 from .environment import environment_map as environment_map
 from .light import LightFrame as LightFrame
 from .light import light_frame as light_frame
+from .reference import caustic_map_reference as caustic_map_reference
