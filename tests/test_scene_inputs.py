@@ -110,3 +110,17 @@ def test_bad_caustic_map_arguments():
         caustic_map(h, s, environment=environment_map(s, 8))  # exact method takes none
     with pytest.raises(ValueError, match="channel"):
         caustic_map(h, s, method="march", environment=environment_map(s, 8), ior=jnp.array([1.33, 1.333, 1.34]))
+
+
+def test_physics_changes_do_not_recompile():
+    import equinox as eqx
+
+    from jaxcaustics.scene.caustic_map import _caustic_map_jit
+
+    s = default_scene()
+    h = jnp.zeros((8, 8))
+    caustic_map(h, s, resolution=8)
+    before = _caustic_map_jit._cache_size()
+    moved = eqx.tree_at(lambda sc: sc.sphere_centers, s, s.sphere_centers + 0.05)
+    caustic_map(h + 0.001, moved, resolution=8, light_dir=(0.2, -1.0, 0.1), ior=1.34)
+    assert _caustic_map_jit._cache_size() == before

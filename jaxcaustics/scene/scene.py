@@ -168,18 +168,6 @@ class Scene(eqx.Module):
             return None
         return float(d) - float(relief)
 
-    def lowest_point(self) -> float:
-        """A bound below every receiver (concrete; for march ranges)."""
-        lows = []
-        if self.pool:
-            relief = 0.0 if self.floor_relief is None else float(jnp.min(self.floor_relief))
-            lows.append(-float(self.depth) + relief)
-        if self.sphere_radii.shape[0]:
-            lows.append(float(jnp.min(self.sphere_centers[:, 1] - self.sphere_radii)))
-        if self.triangles.shape[0]:
-            lows.append(float(jnp.min(self.triangles[..., 1])))
-        return min(lows)
-
 
 def default_scene(*, depth=1.0, ball_center=(0.25, -0.12, -0.15), ball_radius=0.25,
                   light_dir=DEFAULT_SUN, floor_texture=None) -> Scene:
