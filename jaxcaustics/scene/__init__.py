@@ -16,3 +16,5 @@ from .environment import environment_map as environment_map
 from .light import LightFrame as LightFrame
 from .light import light_frame as light_frame
 from .reference import caustic_map_reference as caustic_map_reference
+from .presets import PRESETS as PRESETS
+from .presets import preset as preset
