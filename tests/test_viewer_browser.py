@@ -1,0 +1,94 @@
+"""The viewer in a real browser: headless Chromium (the distribution's) driven by Playwright.
+
+Opens the page, waits for frames, clicks the water, checks that the frames change around the
+clicked point (and not far from it), and writes a screenshot of the page to docs/viewer.png.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("aiohttp")
+
+from render.viewer import TopDownRenderer  # noqa: E402
+from render.viewer.pool import Pool  # noqa: E402
+from render.viewer.server import Viewer  # noqa: E402
+from viewer_support import ServerThread  # noqa: E402
+
+SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "viewer.png"
+FRAME = 384
+
+
+def _browser() -> str | None:
+    for name in (os.environ.get("CHROMIUM"), "chromium", "chromium-browser", "google-chrome"):
+        path = name and shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def _crop(png: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(png)) as im:
+        return np.asarray(im.convert("RGB"), np.float64)
+
+
+def test_page_in_chromium_click_makes_waves():
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    executable = _browser()
+    if executable is None:
+        pytest.skip("no Chromium executable found (apt-get install chromium; or set CHROMIUM)")
+    viewer = Viewer(TopDownRenderer(FRAME), Pool(64), port=0)
+    with ServerThread(viewer) as server, sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1100, "height": 760})
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(server.url)
+            page.wait_for_function("window.viewer && window.viewer.frames >= 3", timeout=30000)
+            canvas = page.locator("#view")
+            box = canvas.bounding_box()
+            time.sleep(0.3)
+            before = _crop(canvas.screenshot())
+            scale = before.shape[1] / box["width"]  # screenshot pixels per CSS pixel
+
+            # Click the water at 70 % across, 30 % down.
+            cx, cy = 0.7 * box["width"], 0.3 * box["height"]
+            frames = page.evaluate("window.viewer.frames")
+            canvas.click(position={"x": cx, "y": cy})
+            page.wait_for_function("window.viewer.drops.length >= 1", timeout=10000)
+            page.wait_for_function(f"window.viewer.frames >= {frames + 10}", timeout=20000)
+            drop = page.evaluate("window.viewer.drops[0]")
+            expected = viewer.renderer.unproject(cx * FRAME / box["width"], cy * FRAME / box["height"])
+            assert (drop["x"], drop["z"]) == pytest.approx(expected, abs=0.01)
+            after = _crop(canvas.screenshot())
+
+            diff = np.abs(after - before).mean(axis=2)
+            r = int(0.12 * before.shape[1])
+            px, py = int(cx * scale), int(cy * scale)
+            near = diff[py - r:py + r, px - r:px + r].mean()
+            qx, qy = int(0.25 * before.shape[1]), int(0.75 * before.shape[0])  # far corner
+            far = diff[qy - r:qy + r, qx - r:qx + r].mean()
+            assert near > 2.0, f"no change around the click (mean |Δ| = {near:.2f} levels)"
+            assert far < 0.25 * near, f"frames changed far from the click ({far:.2f} vs {near:.2f})"
+
+            stats = page.locator("#stats").inner_text()
+            assert "fps" in stats and "caustics" in stats
+            for fx, fy in [(0.3, 0.35), (0.55, 0.7), (0.42, 0.52)]:
+                canvas.click(position={"x": fx * box["width"], "y": fy * box["height"]})
+                time.sleep(0.25)
+            page.wait_for_function(f"window.viewer.frames >= {frames + 30}", timeout=20000)
+            SCREENSHOT.parent.mkdir(exist_ok=True)
+            page.screenshot(path=str(SCREENSHOT))
+            assert SCREENSHOT.stat().st_size > 10000
+            assert not errors, errors
+        finally:
+            browser.close()
