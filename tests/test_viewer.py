@@ -104,10 +104,15 @@ def test_sun_and_chromatic_settings():
     assert r.sun.tolist() == [0.0, -1.0, 0.0]  # unchanged
     r.set_sun([0.2, -1.0, 0.1])
     assert np.isclose(np.linalg.norm(r.sun), 1.0)
+    state = jc.simulate(jc.add_drop(jc.rest_state(WATER), (0.0, 0.0), 0.2, 0.05), jc.WaterParams(), 6)
+    mono, _ = r.render(state)
     r.set_chromatic(True)
-    state = jc.add_drop(jc.rest_state(WATER), (0.0, 0.0), 0.2, 0.05)
-    rgb, _ = r.render(jc.simulate(state, jc.WaterParams(), 6))
-    assert np.abs(rgb[..., 0] / 0.52 - rgb[..., 2] / 0.86).max() > 1e-3  # channels differ
+    rgb, _ = r.render(state)
+    inside = (slice(4, 28), slice(4, 28))
+    # One index of refraction: red and blue light land alike; three: colour fringes.
+    lit = (mono[inside].min(-1) > 1e-3) & (rgb[inside].min(-1) > 1e-3)
+    fringes = (rgb[inside][..., 0] / rgb[inside][..., 2]) / (mono[inside][..., 0] / mono[inside][..., 2])
+    assert lit.mean() > 0.5 and np.ptp(np.log(fringes[lit])) > 1e-2
 
 
 # -- messages -----------------------------------------------------------------------------

@@ -107,9 +107,9 @@ def _shade_above(caustics, x, z):
     gx = jnp.abs((x / tile) - jnp.round(x / tile)) * tile
     gz = jnp.abs((z / tile) - jnp.round(z / tile)) * tile
     grout = jnp.minimum(gx, gz) < 0.006
-    base = jnp.where(grout[..., None], jnp.array([0.28, 0.34, 0.36]), jnp.array([0.52, 0.78, 0.86]))
-    water = jnp.array([0.80, 0.93, 1.0])  # a little blue absorption on the way down and up
-    floor = 0.42 * base * water * light
+    base = jnp.where(grout[..., None], jnp.array([0.22, 0.34, 0.38]), jnp.array([0.36, 0.76, 0.90]))
+    water = jnp.array([0.70, 0.90, 1.0])  # a little blue absorption on the way down and up
+    floor = 0.5 * base * water * light
     inside = (jnp.abs(x) <= 1.0) & (jnp.abs(z) <= 1.0)
     rim = (jnp.maximum(jnp.abs(x), jnp.abs(z)) <= 1.03) & ~inside
     deck = jnp.where(rim[..., None], jnp.array([0.75, 0.74, 0.70]), jnp.array([0.36, 0.33, 0.30]))
@@ -129,8 +129,8 @@ def _shade_below(height, x, z):
     cos_t = 1.0 / jnp.sqrt(1.0 + sx * sx + sz * sz)  # angle between the view ray and the normal
     sin_out = IOR * jnp.sqrt(jnp.maximum(0.0, 1.0 - cos_t * cos_t))
     through = jnp.clip(1.0 - sin_out, 0.0, 1.0) ** 0.5  # fades to 0 at total internal reflection
-    sky = jnp.array([0.55, 0.80, 1.0])
-    deep = jnp.array([0.02, 0.10, 0.16])
+    sky = jnp.array([0.30, 0.55, 0.80])
+    deep = jnp.array([0.01, 0.04, 0.07])
     colour = deep + (sky - deep) * through[..., None]
     inside = (jnp.abs(x) <= 1.0) & (jnp.abs(z) <= 1.0)
     return jnp.where(inside[..., None], colour, jnp.array([0.05, 0.06, 0.07])).astype(jnp.float32)
@@ -140,7 +140,7 @@ class TopDownRenderer:
     """The pool seen straight down (orthographic): floor caustics on a tiled floor.
 
     - `size`: frame width = height in pixels.
-    - `resolution`: floor caustic map resolution (default: the water grid's).
+    - `resolution`: floor caustic map resolution (default: twice the water grid's, at most 512).
     - `extent`: half-width of the square the frame shows, world units (> 1: a deck around
       the pool, where clicks miss the water).
     - `depth`: pool depth (the floor is `y = -depth`).
@@ -223,7 +223,7 @@ class TopDownRenderer:
             timings["surface"] = 1e3 * (time.perf_counter() - t0)
             return rgb, timings
         ior = IOR_RGB if self.chromatic else IOR
-        resolution = self.resolution or height.shape[0]
+        resolution = self.resolution or min(2 * height.shape[0], 512)
         try:
             caustics = jc.floor_caustics(height, depth=self.depth, ior=ior, light_dir=self.sun,
                                          resolution=resolution)
