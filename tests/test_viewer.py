@@ -250,6 +250,32 @@ def test_bad_messages_get_an_error_and_change_nothing(server):
     run(go())
 
 
+def test_drops_that_would_flood_the_pool_are_refused():
+    pool = Pool(16, max_height=0.1)
+    pool.drop(0.0, 0.0, 0.3, 0.08)
+    version, height = pool.version, np.asarray(pool.state.height)
+    with pytest.raises(ValueError, match=r"would rise to 0\.1[3-6]\d* > 0\.1 world units"):
+        pool.drop(0.0, 0.0, 0.3, 0.08)
+    assert pool.version == version and np.array_equal(np.asarray(pool.state.height), height)
+
+
+def test_listens_on_loopback_and_exits_when_the_last_page_closes():
+    async def go():
+        viewer = Viewer(TopDownRenderer(32), Pool(16), port=0, exit_on_close=True, grace=0.1)
+        assert viewer.host == "127.0.0.1"
+        exited = asyncio.Event()
+        viewer.on_exit = exited.set
+        port = await viewer.start()
+        try:
+            assert viewer._runner.addresses[0][:2] == ("127.0.0.1", port)
+            async with Page(port) as page:
+                await page.frame()
+            await asyncio.wait_for(exited.wait(), 5)
+        finally:
+            await viewer.stop()
+    run(go())
+
+
 def test_settings_reach_every_page(server):
     viewer = server.viewer
 

@@ -6,6 +6,7 @@ import threading
 import time
 
 import jax
+import jax.numpy as jnp
 
 import jaxcaustics as jc
 
@@ -14,6 +15,8 @@ class Pool:
     """The water state, changed only under a lock: drops, steps, the fixed-rate loop.
 
     - `size`: water grid `N`; `params`: `jaxcaustics.WaterParams`.
+    - `max_height`: refuse drops that would lift the water above this (world units; the
+      caustic maps need the water well above the floor).
     - `rate`: simulation steps per second of wall time, whatever the pages draw. When the
       machine falls behind, at most `max_catch_up` steps are run per tick and the rest of the
       lag is dropped (the simulation slows down rather than bursting).
@@ -22,7 +25,7 @@ class Pool:
     """
 
     def __init__(self, size: int = 128, params: jc.WaterParams | None = None, *, rate: float = 60.0,
-                 max_catch_up: int = 4):
+                 max_catch_up: int = 4, max_height: float = 0.5):
         if not rate > 0:
             raise ValueError(f"rate must be > 0 steps per second, got {rate!r}")
         self.params = params or jc.WaterParams()
@@ -30,6 +33,7 @@ class Pool:
         self.size = size
         self.rate = float(rate)
         self.max_catch_up = int(max_catch_up)
+        self.max_height = float(max_height)
         self.paused = False
         self.steps = 0
         self.version = 0
@@ -47,9 +51,17 @@ class Pool:
             self._changed.notify_all()
 
     def drop(self, x: float, z: float, radius: float, strength: float) -> None:
-        """A droplet at `(x, z)` (world units), `jaxcaustics.add_drop`."""
+        """A droplet at `(x, z)` (world units), `jaxcaustics.add_drop`.
+
+        **Raises:** `ValueError` (the water unchanged) if the crest would pass `max_height`.
+        """
         with self._lock:
-            self.state = jc.add_drop(self.state, (x, z), radius, strength)
+            state = jc.add_drop(self.state, (x, z), radius, strength)
+            top = float(jnp.max(jnp.abs(state.height)))
+            if top > self.max_height:
+                raise ValueError(f"click: the water would rise to {top:.3g} > {self.max_height:g} "
+                                 "world units; let the waves settle first")
+            self.state = state
             self._bump()
 
     def advance(self, n: int = 1) -> None:
