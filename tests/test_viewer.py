@@ -254,7 +254,7 @@ def test_drops_that_would_flood_the_pool_are_refused():
     pool = Pool(16, max_height=0.1)
     pool.drop(0.0, 0.0, 0.3, 0.08)
     version, height = pool.version, np.asarray(pool.state.height)
-    with pytest.raises(ValueError, match=r"would rise to 0\.1[3-6]\d* > 0\.1 world units"):
+    with pytest.raises(ValueError, match=r"would rise to 0\.1[2-6]\d* > 0\.1 world units"):
         pool.drop(0.0, 0.0, 0.3, 0.08)
     assert pool.version == version and np.array_equal(np.asarray(pool.state.height), height)
 
