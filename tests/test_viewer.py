@@ -20,6 +20,7 @@ pytest.importorskip("aiohttp")
 
 import jaxcaustics as jc  # noqa: E402
 from render.viewer import Renderer, TopDownRenderer, make_renderer  # noqa: E402
+from render.viewer.renderer import RENDERERS  # noqa: E402
 from render.viewer.messages import MessageError, parse  # noqa: E402
 from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer, ViewerError  # noqa: E402
@@ -52,16 +53,44 @@ def run(coro):
 
 # -- renderer protocol --------------------------------------------------------------------
 
-def test_topdown_renderer_implements_the_protocol():
-    r = TopDownRenderer(64)
+@pytest.mark.parametrize("name", sorted(RENDERERS))
+def test_registered_renderers_follow_the_protocol(name):
+    """Every renderer `--renderer` can name (the 3-D one too, once registered)."""
+    r = make_renderer(name, 64)
     assert isinstance(r, Renderer)
-    assert isinstance(make_renderer("topdown", 64), TopDownRenderer)
+    w, h = r.size
+    state = jc.simulate(jc.add_drop(jc.rest_state(WATER), (0.2, -0.1), 0.2, 0.03), jc.WaterParams(), 4)
+    for below in (False, True):
+        r.set_view(below)
+        rgb, timings = r.render(state)
+        assert rgb.shape == (h, w, 3) and rgb.dtype == np.float32 and np.all(np.isfinite(rgb))
+        assert timings and all(isinstance(v, float) and v >= 0 for v in timings.values())
+        hits = 0
+        for x, z in [(0.0, 0.0), (0.5, -0.25), (-0.7, 0.6)]:
+            p = r.project(x, 0.0, z)
+            if p is not None and 0 <= p[0] < w and 0 <= p[1] < h:
+                assert r.unproject(*p) == pytest.approx((x, z), abs=1e-4)
+                hits += 1
+        assert hits >= 1, "the pool centre region should be in view"
+    r.set_view(False)
+    r.orbit(0.2, -0.1)
+    sun = r.sun.copy() if hasattr(r, "sun") else None
+    with pytest.raises(ValueError):
+        r.set_sun([0.0, 1.0, 0.0])  # pointing up
+    if sun is not None:
+        assert np.array_equal(r.sun, sun)
+    r.set_sun([0.1, -1.0, 0.0])
+    r.set_chromatic(True)
+    assert r.render(state)[0].shape == (h, w, 3)
     with pytest.raises(ValueError, match="renderer must be"):
         make_renderer("raytracer", 64)
+
+
+def test_topdown_flat_water_lights_the_floor_evenly():
+    r = TopDownRenderer(64)
+    assert make_renderer("topdown", 64).size == (64, 64)
     rgb, timings = r.render(jc.rest_state(WATER))
-    assert rgb.shape == (64, 64, 3) and rgb.dtype == np.float32
-    assert set(timings) == {"caustics", "shade"} and all(v >= 0 for v in timings.values())
-    # Flat water lights the floor evenly: every floor-tile pixel has the same colour.
+    assert set(timings) == {"caustics", "shade"}
     inside = rgb[8:56, 8:56].reshape(-1, 3)
     assert np.ptp(np.max(inside, axis=1)) > 0  # grout lines differ from tiles
     assert np.isclose(np.median(inside[:, 1]), inside[:, 1].max(), rtol=1e-6)

@@ -23,7 +23,10 @@ from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer  # noqa: E402
 from viewer_support import ServerThread  # noqa: E402
 
-SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "viewer.png"
+#: Where the README's screenshot goes (`JAXCAUSTICS_VIEWER_SCREENSHOT` redirects it, e.g. to a
+#: CI artifact, so that a test run need not touch the tracked file).
+SCREENSHOT = Path(os.environ.get("JAXCAUSTICS_VIEWER_SCREENSHOT")
+                  or Path(__file__).resolve().parent.parent / "docs" / "viewer.png")
 FRAME = 384
 
 
@@ -49,7 +52,7 @@ def test_page_in_chromium_click_makes_waves():
     with ServerThread(viewer) as server, sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
         try:
-            page = browser.new_page(viewport={"width": 1100, "height": 760})
+            page = browser.new_page(viewport={"width": 1100, "height": 900})
             errors = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(server.url)
@@ -86,7 +89,7 @@ def test_page_in_chromium_click_makes_waves():
                 canvas.click(position={"x": fx * box["width"], "y": fy * box["height"]})
                 time.sleep(0.25)
             page.wait_for_function(f"window.viewer.frames >= {frames + 30}", timeout=20000)
-            SCREENSHOT.parent.mkdir(exist_ok=True)
+            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(SCREENSHOT))
             assert SCREENSHOT.stat().st_size > 10000
             assert not errors, errors

@@ -26,7 +26,7 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
 def jpeg(pixels: np.ndarray, quality: int = 85) -> bytes:
     """uint8 `(H, W, 3)` → JPEG bytes (the live stream)."""
     buf = io.BytesIO()
-    Image.fromarray(pixels, "RGB").save(buf, "JPEG", quality=quality)
+    Image.fromarray(pixels).save(buf, "JPEG", quality=quality)
     return buf.getvalue()
 
 
@@ -47,7 +47,7 @@ def gif(frames: list[np.ndarray], durations_ms: list[float]) -> bytes:
     """uint8 frames `(H, W, 3)` → an animated GIF (looping) with per-frame durations."""
     if not frames:
         raise ValueError("a recording needs at least one frame")
-    images = [Image.fromarray(f, "RGB") for f in frames]
+    images = [Image.fromarray(f) for f in frames]
     buf = io.BytesIO()
     images[0].save(buf, "GIF", save_all=True, append_images=images[1:], loop=0,
                    duration=[max(20, int(round(d))) for d in durations_ms], optimize=False)

@@ -291,6 +291,8 @@ class Viewer:
             reply = await self._apply(client, msg)
         except (MessageError, ValueError, TypeError) as e:
             reply = {"type": "error", "message": str(e)}
+        except Exception as e:  # the page learns of it; the server carries on
+            reply = {"type": "error", "message": f"internal error: {type(e).__name__}: {e}"}
         if reply is not None:
             await client.send_json(reply)
 
