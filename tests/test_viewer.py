@@ -144,6 +144,15 @@ def test_sun_and_chromatic_settings():
     assert lit.mean() > 0.5 and np.ptp(np.log(fringes[lit])) > 1e-2
 
 
+def test_tone_map_table_matches_the_srgb_curve():
+    from render.viewer.frames import to_srgb, to_uint8
+
+    rgb = np.random.default_rng(0).uniform(-0.5, 2.0, (64, 64, 3)).astype(np.float32)
+    exact = np.round(to_srgb(rgb) * 255).astype(int)
+    assert np.abs(to_uint8(rgb).astype(int) - exact).max() <= 1
+    assert to_uint8(np.array([[[0.0, 1.0, 0.5]]], np.float32)).tolist() == [[[0, 255, 188]]]
+
+
 # -- messages -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("text, match", [

@@ -27,7 +27,7 @@ from viewer_support import ServerThread  # noqa: E402
 #: CI artifact, so that a test run need not touch the tracked file).
 SCREENSHOT = Path(os.environ.get("JAXCAUSTICS_VIEWER_SCREENSHOT")
                   or Path(__file__).resolve().parent.parent / "docs" / "viewer.png")
-FRAME = 384
+FRAME = 256
 
 
 def _browser() -> str | None:

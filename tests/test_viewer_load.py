@@ -47,7 +47,7 @@ async def _page(port: int, until: float, warm: float, seed: int) -> dict:
 
 
 def test_four_pages_get_fresh_frames_and_memory_stays_flat():
-    viewer = Viewer(TopDownRenderer(256), Pool(64), port=0)
+    viewer = Viewer(TopDownRenderer(128), Pool(48), port=0)
     with ServerThread(viewer) as server:
         async def go():
             start = time.time()

@@ -25,6 +25,9 @@ frame, `px` grows to the right, `py` downwards, and pixel `(row i, column j)` ha
   `ValueError` for a direction it cannot use, leaving the old one.
 - `set_chromatic(on)`: refraction with three indices of refraction (r, g, b) or one.
 
+Optional: `warm_up(n)`, compile the variants the settings can switch to (for an `(n, n)` water
+grid) without changing any setting; the server calls it in a background thread at start.
+
 A 3-D renderer that implements these methods replaces `TopDownRenderer` in `Viewer` unchanged.
 """
 
@@ -212,6 +215,17 @@ class TopDownRenderer:
         self.chromatic = bool(on)
 
     # -- frames ------------------------------------------------------------------------------
+    def warm_up(self, n: int) -> None:
+        """Compile every variant (one or three IORs, above and below) for `(n, n)` water,
+        so that toggling a setting does not stall the stream; settings are unchanged."""
+        x, z = self._grid()
+        height = jnp.zeros((n, n), jnp.float32)
+        resolution = self.resolution or min(2 * n, 512)
+        for ior in (IOR, IOR_RGB):
+            caustics = jc.floor_caustics(height, depth=self.depth, ior=ior, resolution=resolution)
+            jax.block_until_ready(_shade_above(caustics, x, z))
+        jax.block_until_ready(_shade_below(height, x, z))
+
     def render(self, state: jc.WaterState) -> tuple[np.ndarray, dict[str, float]]:
         """One frame of `state`: `(rgb (H, W, 3) float32 linear, {pass: ms})`."""
         x, z = self._grid()

@@ -139,6 +139,10 @@ class Viewer:
         self._thread = threading.Thread(target=self._render_loop, name="jaxcaustics-render",
                                         daemon=True)
         self._thread.start()
+        warm_up = getattr(self.renderer, "warm_up", None)
+        if warm_up is not None:  # compile the other views while the first pages load
+            threading.Thread(target=warm_up, args=(self.pool.size,), name="jaxcaustics-warm-up",
+                             daemon=True).start()
         return self.port
 
     async def stop(self) -> None:
