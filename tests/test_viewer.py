@@ -299,7 +299,8 @@ def test_drops_that_would_flood_the_pool_are_refused():
 
 def test_listens_on_loopback_and_exits_when_the_last_page_closes():
     async def go():
-        viewer = Viewer(TopDownRenderer(32), Pool(16), port=0, exit_on_close=True, grace=0.1)
+        viewer = Viewer(TopDownRenderer(32), Pool(16), port=0, exit_on_close=True, grace=0.1,
+                        warm_up=False)
         assert viewer.host == "127.0.0.1"
         exited = asyncio.Event()
         viewer.on_exit = exited.set
@@ -403,11 +404,11 @@ def test_port_in_use_is_a_clear_error_and_stop_releases_the_port():
     port = sock.getsockname()[1]
 
     async def go():
-        viewer = Viewer(TopDownRenderer(32), Pool(16), port=port)
+        viewer = Viewer(TopDownRenderer(32), Pool(16), port=port, warm_up=False)
         with pytest.raises(ViewerError, match=f"127.0.0.1:{port}: the port is already in use"):
             await viewer.start()
         sock.close()
-        viewer = Viewer(TopDownRenderer(32), Pool(16), port=port)
+        viewer = Viewer(TopDownRenderer(32), Pool(16), port=port, warm_up=False)
         assert await viewer.start() == port
         await viewer.stop()
         again = socket.socket()

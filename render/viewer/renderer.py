@@ -26,7 +26,7 @@ frame, `px` grows to the right, `py` downwards, and pixel `(row i, column j)` ha
 - `set_chromatic(on)`: refraction with three indices of refraction (r, g, b) or one.
 
 Optional: `warm_up(n)`, compile the variants the settings can switch to (for an `(n, n)` water
-grid) without changing any setting; the server calls it in a background thread at start.
+grid) without changing any setting; the server calls it at start, before streaming.
 
 A 3-D renderer that implements these methods replaces `TopDownRenderer` in `Viewer` unchanged.
 """

@@ -68,13 +68,15 @@ class Viewer:
     - `fit_resolution`: resolution the fit panel fits at; `fitter`: the fit function
       (default `fitting.run_fit`, same signature).
     - `exit_on_close`: stop the server once the last page closes (after `grace` seconds).
+    - `warm_up`: at `start`, compile the views the settings can switch to (the renderer's
+      optional `warm_up`), so that a toggle never stalls the stream.
     """
 
     def __init__(self, renderer: Renderer | None = None, pool: Pool | None = None, *,
                  size: int = 128, frame_size: int = 512, host: str = "127.0.0.1",
                  port: int = 8765, rate: float = 60.0, quality: int = 85, max_fps: float = 60.0,
                  fit_resolution: int = 32, fitter: Callable | None = None,
-                 exit_on_close: bool = False, grace: float = 3.0):
+                 exit_on_close: bool = False, grace: float = 3.0, warm_up: bool = True):
         self.renderer = renderer if renderer is not None else make_renderer("auto", frame_size)
         if not isinstance(self.renderer, Renderer):
             raise TypeError("renderer must implement render.viewer.Renderer")
@@ -86,6 +88,7 @@ class Viewer:
             from .fitting import run_fit as fitter
         self.fitter = fitter
         self.exit_on_close, self.grace = exit_on_close, float(grace)
+        self.warm_up = bool(warm_up)
         self.on_exit: Callable[[], None] | None = None
         self.view = {"below": False, "chromatic": False, "sun": [0.0, -1.0, 0.0]}
         self.render_fps = 0.0
@@ -134,15 +137,15 @@ class Viewer:
             raise ViewerError(f"cannot listen on {self.host}:{self.port}: {e.strerror or e}") from None
         self.port = self._runner.addresses[0][1]
         await asyncio.to_thread(self._render_now)  # compile the renderer before the first page
+        warm_up = getattr(self.renderer, "warm_up", None)
+        if self.warm_up and warm_up is not None:
+            # Compile the other views now: compiling while streaming would stall the frames.
+            await asyncio.to_thread(warm_up, self.pool.size)
         self._closing.clear()
         self.pool.start()
         self._thread = threading.Thread(target=self._render_loop, name="jaxcaustics-render",
                                         daemon=True)
         self._thread.start()
-        warm_up = getattr(self.renderer, "warm_up", None)
-        if warm_up is not None:  # compile the other views while the first pages load
-            threading.Thread(target=warm_up, args=(self.pool.size,), name="jaxcaustics-warm-up",
-                             daemon=True).start()
         return self.port
 
     async def stop(self) -> None:
