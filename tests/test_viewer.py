@@ -24,20 +24,10 @@ from render.viewer.renderer import RENDERERS  # noqa: E402
 from render.viewer.messages import MessageError, parse  # noqa: E402
 from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer, ViewerError  # noqa: E402
-from viewer_support import Page, ServerThread  # noqa: E402
+from viewer_support import Page, ServerThread, fake_fitter  # noqa: E402
 
 FRAME = 128
 WATER = 32
-
-
-def fake_fitter(target, *, mode, n_drops, steps, resolution, progress):
-    """Stands in for `run_fit` (a real fit compiles for minutes on CPU): same messages."""
-    progress({"stage": 0, "loss": 0.5, "seconds": 0.01})
-    progress({"stage": 1, "loss": 0.1, "seconds": 0.01})
-    from render.viewer.fitting import caustic_png
-    return {"mode": mode, "loss": 0.1, "history": [1.0, 0.5, 0.1],
-            "image": caustic_png(np.ones((8, 8))), "target": caustic_png(target),
-            "shape": list(target.shape), "n_drops": n_drops}
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ pytest.importorskip("aiohttp")
 from render.viewer import TopDownRenderer  # noqa: E402
 from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer  # noqa: E402
-from viewer_support import ServerThread  # noqa: E402
+from viewer_support import ServerThread, fake_fitter  # noqa: E402
 
 #: Where the README's screenshot goes (`JAXCAUSTICS_VIEWER_SCREENSHOT` redirects it, e.g. to a
 #: CI artifact, so that a test run need not touch the tracked file).
@@ -43,12 +43,12 @@ def _crop(png: bytes) -> np.ndarray:
         return np.asarray(im.convert("RGB"), np.float64)
 
 
-def test_page_in_chromium_click_makes_waves():
+def test_page_in_chromium_click_makes_waves(tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     executable = _browser()
     if executable is None:
         pytest.skip("no Chromium executable found (apt-get install chromium; or set CHROMIUM)")
-    viewer = Viewer(TopDownRenderer(FRAME), Pool(64), port=0)
+    viewer = Viewer(TopDownRenderer(FRAME), Pool(64), port=0, fitter=fake_fitter)
     with ServerThread(viewer) as server, sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
         try:
@@ -89,6 +89,29 @@ def test_page_in_chromium_click_makes_waves():
                 canvas.click(position={"x": fx * box["width"], "y": fy * box["height"]})
                 time.sleep(0.25)
             page.wait_for_function(f"window.viewer.frames >= {frames + 30}", timeout=20000)
+
+            # Save frame: the browser downloads the PNG the server sends.
+            with page.expect_download() as download:
+                page.click("#save-png")
+            assert download.value.suggested_filename.endswith(".png")
+            saved = tmp_path / "frame.png"
+            download.value.save_as(saved)
+            with Image.open(saved) as im:
+                assert im.size == (FRAME, FRAME)
+
+            # Fit panel: choose a target, run the (stand-in) fit, see result and loss curve.
+            target = tmp_path / "target.png"
+            Image.fromarray((np.indices((32, 32)).sum(0) * 4).astype(np.uint8)).save(target)
+            page.set_input_files("#fit-file", str(target))
+            page.wait_for_function("!document.getElementById('fit-start').disabled")
+            page.click("#fit-start")
+            page.wait_for_function("document.getElementById('fit-status').textContent.startsWith('done')",
+                                   timeout=10000)
+            assert page.get_attribute("#fit-current", "src").startswith("data:image/png;base64,")
+            curve = page.evaluate("""() => { const c = document.getElementById('loss');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; return n; }""")
+            assert curve > 100, "no loss curve drawn"
             SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(SCREENSHOT))
             assert SCREENSHOT.stat().st_size > 10000

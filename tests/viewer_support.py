@@ -104,3 +104,15 @@ def rss_bytes() -> int:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024
     raise OSError("no VmRSS in /proc/self/status")
+
+
+def fake_fitter(target, *, mode, n_drops, steps, resolution, progress):
+    """Stands in for `render.viewer.fitting.run_fit` (a real fit compiles for minutes on
+    CPU): the same messages, two progress stages and a result."""
+    from render.viewer.fitting import caustic_png
+
+    progress({"stage": 0, "loss": 0.5, "seconds": 0.01})
+    progress({"stage": 1, "loss": 0.1, "seconds": 0.01})
+    return {"mode": mode, "loss": 0.1, "history": [1.0, 0.5, 0.1],
+            "image": caustic_png(np.ones((8, 8))), "target": caustic_png(target),
+            "shape": list(target.shape), "n_drops": n_drops}
