@@ -192,6 +192,18 @@ def test_page_and_script_are_served(server):
     run(go())
 
 
+def test_websocket_from_another_origin_is_refused(server):
+    async def go():
+        async with aiohttp.ClientSession() as s:
+            with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+                await s.ws_connect(server.url + "ws", origin="http://evil.example")
+            assert e.value.status == 403
+            ws = await s.ws_connect(server.url + "ws", origin=server.url.rstrip("/"))
+            assert (await ws.receive_json(timeout=10))["type"] == "hello"
+            await ws.close()
+    run(go())
+
+
 def test_frames_are_decodable_one_in_flight(server):
     async def go():
         async with Page(server.port) as page:

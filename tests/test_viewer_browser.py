@@ -59,36 +59,56 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
             page.wait_for_function("window.viewer && window.viewer.frames >= 3", timeout=30000)
             canvas = page.locator("#view")
             box = canvas.bounding_box()
-            time.sleep(0.3)
-            before = _crop(canvas.screenshot())
-            scale = before.shape[1] / box["width"]  # screenshot pixels per CSS pixel
+            scale = page.evaluate("window.devicePixelRatio")  # screenshot pixels per CSS pixel
 
+            # Pause (the page's checkbox), so that only the drop changes the frames.
+            page.click("#pause")
+            page.wait_for_function("document.getElementById('pause').checked")
+            time.sleep(0.3)
+            frames = page.evaluate("window.viewer.frames")
+            page.wait_for_function(f"window.viewer.frames >= {frames}", timeout=5000)
+            before = _crop(canvas.screenshot())
             # Click the water at 70 % across, 30 % down.
             cx, cy = 0.7 * box["width"], 0.3 * box["height"]
             frames = page.evaluate("window.viewer.frames")
             canvas.click(position={"x": cx, "y": cy})
             page.wait_for_function("window.viewer.drops.length >= 1", timeout=10000)
-            page.wait_for_function(f"window.viewer.frames >= {frames + 10}", timeout=20000)
+            page.wait_for_function(f"window.viewer.frames >= {frames + 1}", timeout=20000)
+            time.sleep(0.2)
             drop = page.evaluate("window.viewer.drops[0]")
             expected = viewer.renderer.unproject(cx * FRAME / box["width"], cy * FRAME / box["height"])
             assert (drop["x"], drop["z"]) == pytest.approx(expected, abs=0.01)
             after = _crop(canvas.screenshot())
 
-            diff = np.abs(after - before).mean(axis=2)
+            diff = np.abs(after - before).max(axis=2)
+            sb = page.locator("#stats").bounding_box()  # the fps overlay changes by itself
+            x0, y0 = int((sb["x"] - box["x"]) * scale), int((sb["y"] - box["y"]) * scale)
+            diff[max(0, y0):y0 + int(sb["height"] * scale) + 2, max(0, x0):x0 + int(sb["width"] * scale) + 2] = 0
             r = int(0.12 * before.shape[1])
             px, py = int(cx * scale), int(cy * scale)
-            near = diff[py - r:py + r, px - r:px + r].mean()
+            near = diff[py - r:py + r, px - r:px + r]
             qx, qy = int(0.25 * before.shape[1]), int(0.75 * before.shape[0])  # far corner
-            far = diff[qy - r:qy + r, qx - r:qx + r].mean()
-            assert near > 2.0, f"no change around the click (mean |Δ| = {near:.2f} levels)"
-            assert far < 0.25 * near, f"frames changed far from the click ({far:.2f} vs {near:.2f})"
+            far = diff[qy - r:qy + r, qx - r:qx + r]
+            assert near.max() > 40 and (near > 8).mean() > 0.02, \
+                f"no change around the click (max |Δ| {near.max():.0f}, {(near > 8).mean():.1%} changed)"
+            assert far.max() <= 8, f"frames changed far from the click (max |Δ| {far.max():.0f})"
+            changed = np.argwhere(diff > 8)
+            centre = changed.mean(axis=0)
+            assert np.hypot(centre[1] - px, centre[0] - py) < 0.05 * before.shape[1]
 
+            # Running again, the waves spread.
+            page.click("#pause")
+            frames = page.evaluate("window.viewer.frames")
+            page.wait_for_function(f"window.viewer.frames >= {frames + 10}", timeout=20000)
             stats = page.locator("#stats").inner_text()
             assert "fps" in stats and "caustics" in stats
             for fx, fy in [(0.3, 0.35), (0.55, 0.7), (0.42, 0.52)]:
                 canvas.click(position={"x": fx * box["width"], "y": fy * box["height"]})
                 time.sleep(0.25)
             page.wait_for_function(f"window.viewer.frames >= {frames + 30}", timeout=20000)
+            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(SCREENSHOT))  # for the README, before the stand-in fit
+            assert SCREENSHOT.stat().st_size > 10000
 
             # Save frame: the browser downloads the PNG the server sends.
             with page.expect_download() as download:
@@ -112,9 +132,6 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
                 let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; return n; }""")
             assert curve > 100, "no loss curve drawn"
-            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT))
-            assert SCREENSHOT.stat().st_size > 10000
             assert not errors, errors
         finally:
             browser.close()

@@ -121,6 +121,7 @@ class Pool:
                     due = now
             else:
                 due = now + period
+                window_t, window_steps = now, 0  # the rate measures running time only
             if now - window_t >= 1.0:
                 self.measured_rate = window_steps / (now - window_t)
                 window_t, window_steps = now, 0

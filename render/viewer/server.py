@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 from typing import Callable
+from urllib.parse import urlsplit
 
 import numpy as np
 from aiohttp import WSMsgType, web
@@ -167,6 +168,10 @@ class Viewer:
         return web.FileResponse(STATIC / "index.html")
 
     async def _websocket(self, request):
+        origin = request.headers.get("Origin")
+        if origin is not None and urlsplit(origin).netloc != request.host:
+            # Another site's page in the user's browser must not drive the pool.
+            raise web.HTTPForbidden(text=f"WebSocket from origin {origin!r} refused")
         ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=16 * 2**20)
         await ws.prepare(request)
         client = _Client(ws)

@@ -17,8 +17,9 @@ function send(obj) {
   if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
 }
 
-function status(text) {
+function status(text, error = false) {
   $("status").textContent = text;
+  $("status").className = error ? "error" : "";
 }
 
 function connect() {
@@ -88,7 +89,7 @@ function onJSON(msg) {
       if (drag && drag.mode === "drops" && /misses the water/.test(msg.message)) {
         drag.mode = "orbit"; // a drag that starts off the water turns the camera
       } else if (!/misses the water/.test(msg.message)) {
-        status(msg.message);
+        status(msg.message, true);
       }
       break;
   }
@@ -205,7 +206,7 @@ $("sun-el").addEventListener("change", sendSun);
 let fitImage = null;
 
 function takeFile(file) {
-  if (!file || !file.type.startsWith("image/")) return status("drop an image file");
+  if (!file || !file.type.startsWith("image/")) return status("drop an image file", true);
   const reader = new FileReader();
   reader.onload = () => {
     fitImage = reader.result; // a data URL; the server accepts it as is
