@@ -29,6 +29,7 @@ sRGB happen only when writing 8-bit images (`render.output`).
 from __future__ import annotations
 
 import collections
+import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -352,20 +353,31 @@ class Renderer:
             return self._flat_maps
         return None
 
-    def __call__(self, height) -> jnp.ndarray:
-        """Render the water `height` `(N, N)` (world units): linear RGB `(H, W, 3)`."""
+    def __call__(self, height, timings: dict | None = None) -> jnp.ndarray:
+        """Render the water `height` `(N, N)` (world units): linear RGB `(H, W, 3)`.
+
+        With a `timings` dict, the passes are run one after the other to completion and their
+        wall times (milliseconds: `"caustics"`, `"frame"`) are stored in it."""
         jc.surface.check_lit_surface(height, self.scene.floor_clearance() if self.scene.pool else None,
                                      np.asarray(self.scene.light_dir))
         height = jnp.asarray(height)
         if height.ndim != 2 or height.shape[0] != height.shape[1] or height.shape[0] < 2:
             raise ValueError(f"height must be a square (N, N) array with N >= 2, got shape {height.shape}")
-        if not jnp.issubdtype(height.dtype, jnp.floating):
-            height = height.astype(jnp.result_type(float))
+        # One float type for the water and the scene (a float64 scene renders float32 water).
+        height = height.astype(jnp.result_type(height.dtype, self.scene.depth.dtype, float))
         plan = self.plan(height)
+        t0 = time.perf_counter()
         maps = self.light_maps(height, plan)
+        if timings is not None:
+            jax.block_until_ready(maps)
+            timings["caustics"] = 1e3 * (time.perf_counter() - t0)
+        t1 = time.perf_counter()
         rgb = _frame_jit(height, self.scene, self.camera, self.mesh, self.above, maps,
                          tuple(jnp.asarray(i, height.dtype) for i in self.iors), self._t_flat,
                          self._frame, plan=plan)
+        if timings is not None:
+            rgb.block_until_ready()
+            timings["frame"] = 1e3 * (time.perf_counter() - t1)
         self.passes_run.update(plan.passes)
         self.last_plan = plan
         return rgb

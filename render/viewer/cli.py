@@ -38,7 +38,10 @@ def add_parser(subparsers):
         description="Serve the live pool on a local web page (127.0.0.1 unless --host says "
                     "otherwise) and open it in the browser. Click or drag on the water for "
                     "droplets; Ctrl-C stops the server.")
-    p.add_argument("--scene", choices=["pool"], default="pool", help="scene to show (default pool)")
+    from jaxcaustics.scene.presets import PRESETS
+
+    p.add_argument("--scene", choices=sorted(PRESETS), default="pool",
+                   help="scene to show with the 3-D renderer (default pool)")
     p.add_argument("--size", type=_positive, default=128, help="water grid N (default 128)")
     p.add_argument("--frame-size", type=_positive, default=512,
                    help="frame width and height in pixels (default 512)")
@@ -69,7 +72,7 @@ def run(args) -> int:
         print(f"jaxcaustics view: error: --rate must be > 0, got {args.rate}", file=sys.stderr)
         return 2
     try:
-        renderer = make_renderer(args.renderer, args.frame_size)
+        renderer = make_renderer(args.renderer, args.frame_size, scene=args.scene)
         viewer = Viewer(renderer, size=args.size, host=args.host, port=args.port, rate=args.rate,
                         exit_on_close=args.exit_on_close)
         serve(viewer, open_browser=not args.no_browser)

@@ -255,14 +255,22 @@ class TopDownRenderer:
 
 #: The renderers `--renderer` can name: name → factory `(size) -> Renderer`. The 3-D frame
 #: renderer registers here as `"frame"`; `"auto"` then picks it.
-RENDERERS = {"topdown": TopDownRenderer}
+def _frame_renderer(size: int, *, scene: str = "pool") -> Renderer:
+    """The 3-D frame pipeline (`render.viewer.frame_renderer`, imported when chosen)."""
+    from .frame_renderer import FrameRenderer
+
+    return FrameRenderer(size, scene=scene)
 
 
-def make_renderer(choice: str = "auto", size: int = 512) -> Renderer:
+RENDERERS = {"topdown": TopDownRenderer, "frame": _frame_renderer}
+
+
+def make_renderer(choice: str = "auto", size: int = 512, *, scene: str = "pool") -> Renderer:
     """The renderer named `choice` (a key of `RENDERERS`, or `"auto"`: `"frame"` where it is
-    registered, else `"topdown"`) for `size`-pixel frames."""
+    registered, else `"topdown"`) for `size`-pixel frames; the 3-D one shows the preset `scene`
+    (the top-down view always shows the bare pool's floor)."""
     if choice == "auto":
         choice = "frame" if "frame" in RENDERERS else "topdown"
     if choice not in RENDERERS:
         raise ValueError(f"renderer must be 'auto' or one of {sorted(RENDERERS)}, got {choice!r}")
-    return RENDERERS[choice](size)
+    return RENDERERS[choice](size, scene=scene) if choice == "frame" else RENDERERS[choice](size)
