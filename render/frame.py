@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcaustics as jc
+from jaxcaustics._kernels import materialized
 from jaxcaustics.optics import DEFAULT_IOR, check_ior, flat_transmittance
 from jaxcaustics.scene import Scene, caustic_map, default_scene, light_frame
 from jaxcaustics.scene.light import to_pixels
@@ -89,16 +90,19 @@ def _face_normals(vertices, faces):
     return shade.normalize(n)
 
 
-def gbuffer(camera: Camera, mesh: SceneMesh, scene: Scene) -> GBuffer:
-    """Rasterise the scene's triangles and read exact surface attributes at every pixel."""
-    frags = rasterize(camera, mesh.vertices, mesh.faces)
+def gbuffer(camera: Camera, mesh: SceneMesh, scene: Scene, budget=(None, None)) -> tuple[GBuffer, jnp.ndarray]:
+    """Rasterise the scene's triangles and read exact surface attributes at every pixel.
+
+    `budget`: the rasteriser's static `(max_rows, max_fragments)` (`None`: its defaults).
+    **Returns:** the `GBuffer` and the rasteriser's overflow count (0: complete)."""
+    frags = rasterize(camera, mesh.vertices, mesh.faces, max_rows=budget[0], max_fragments=budget[1])
     tri = jnp.maximum(frags.triangle_id, 0)
     covered = frags.covered
     point = interpolate(mesh.vertices, mesh.faces, frags)
     receiver = jnp.where(covered, mesh.receiver[tri], -1)  # (DECK = −2 is seen, but lit directly)
     face_n = _face_normals(mesh.vertices, mesh.faces)[tri]
     normal, albedo, spec, shin = surface_attributes(scene, receiver, point, face_n)
-    return GBuffer(point, normal, receiver, albedo, spec, shin, frags.depth)
+    return GBuffer(point, normal, receiver, albedo, spec, shin, frags.depth), frags.overflow
 
 
 def _to_eye(camera: Camera, point):
@@ -191,11 +195,12 @@ def _refract_sample(camera, image, g_depth, surface, direction, distance, refrac
     return q[..., 0], q[..., 1], s
 
 
-def _water(camera, height, iors, scene_rgb, g, reflection, plan: Plan, sun_dir):
-    """The water surface's colour `(H, W, 3)` and where it is the nearest thing seen."""
+def _water(camera, height, iors, scene_rgb, g, reflection, plan: Plan, sun_dir, budget):
+    """The water surface's colour `(H, W, 3)`, where it is the nearest thing seen, and the
+    rasteriser's overflow count."""
     vertices, faces = grid_mesh(height)
     normals = jc.normals(height).reshape(-1, 3)
-    frags = rasterize(camera, vertices, faces)
+    frags = rasterize(camera, vertices, faces, max_rows=budget[0], max_fragments=budget[1])
     surface = interpolate(vertices, faces, frags)
     n_up = shade.normalize(interpolate(normals, faces, frags))
     visible = frags.covered & (frags.depth < g.depth)
@@ -239,11 +244,13 @@ def _water(camera, height, iors, scene_rgb, g, reflection, plan: Plan, sun_dir):
         reflected = shade.sample_bilinear(rgb_r, rx, ry) * seen + under * (1 - seen)
         rgb = (1 - trans) * reflected + trans * window
         rgb = shade.water_tint(rgb, dist_eye)
-    return rgb, visible
+    return rgb, visible, frags.overflow
 
 
-def _frame(height, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: Plan):
-    g = gbuffer(camera, mesh, scene)
+def _frame(height, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: Plan, budgets):
+    """The planned passes; `budgets` (static): rasteriser budgets of the scene, mirrored and
+    water passes. **Returns:** `(rgb, overflow)`, overflow > 0 when a budget was too small."""
+    g, overflow = gbuffer(camera, mesh, scene, budgets[0])
     scene_rgb = shade_scene(g, camera, scene, frame, maps, t_flat)
     sun_dir = jnp.stack(frame.l)
     # The sky behind everything (from below: the deep water colour).
@@ -256,18 +263,35 @@ def _frame(height, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: 
         dist = jnp.linalg.norm(g.point - camera.eye, axis=-1)[..., None]
         deep = jnp.asarray(shade.WATER_COLOR) * SUN * AMBIENT
         scene_rgb = jnp.where(g.covered[..., None], shade.water_tint(scene_rgb, dist), deep)
+    # Materialise what later passes sample (XLA CPU would otherwise fuse the whole shading into
+    # every bilinear tap that reads it, recomputing it a dozen times; see `jaxcaustics._kernels`).
+    valid = jnp.isfinite(height[0, 0])
+    scene_rgb = materialized(lambda x: x, valid, scene_rgb)
     reflection = None
     if plan.reflection:
         mirrored = mirror(camera)
-        gm = gbuffer(mirrored, above if plan.view == "above" else mesh, scene)
+        gm, over = gbuffer(mirrored, above if plan.view == "above" else mesh, scene, budgets[1])
+        overflow = overflow + over
         keep = gm.covered & ((gm.point[..., 1] > 0) if plan.view == "above" else (gm.point[..., 1] < 0))
         rgb = shade_scene(gm, mirrored, scene, frame, maps, t_flat)
-        reflection = (rgb, keep)
-    water_rgb, visible = _water(camera, height, iors, scene_rgb, g, reflection, plan, sun_dir)
-    return jnp.where(visible[..., None], water_rgb, scene_rgb)
+        reflection = materialized(lambda a, b: (a, b), valid, rgb, keep)
+    water_rgb, visible, over = _water(camera, height, iors, scene_rgb, g, reflection, plan, sun_dir, budgets[2])
+    return jnp.where(visible[..., None], water_rgb, scene_rgb), overflow + over
 
 
-_frame_jit = jax.jit(_frame, static_argnames=("plan",))
+_frame_jit = jax.jit(_frame, static_argnames=("plan", "budgets"))
+
+
+def _budget(needed: tuple[int, int]) -> tuple[int, int]:
+    """Static rasteriser budgets for work `needed` = `(rows, fragments)`: 15 % headroom, rounded
+    up on a grid of ratio √2 so that moving water or a slowly orbiting camera rarely changes
+    them (each change compiles the frame once more)."""
+    def up(x):
+        x = max(int(1.15 * x), 64)
+        k = int(np.ceil(2 * np.log2(x)))
+        return int(np.ceil(2 ** (k / 2)))
+
+    return up(needed[0]), up(needed[1])
 
 
 class Renderer:
@@ -305,7 +329,8 @@ class Renderer:
             raise ValueError(f"refraction must be one of {REFRACTIONS}, got {refraction!r}")
         if not isinstance(chromatic, (bool, np.bool_)) or not isinstance(skip, (bool, np.bool_)):
             raise TypeError("chromatic and skip must be bools")
-        self.camera = default_camera(view) if camera is None else camera
+        self._camera = default_camera(view) if camera is None else camera
+        self._budgets = None
         eye_y = float(self.camera.eye[1])
         if (view == "above") != (eye_y > 0):
             raise ValueError(f"view={view!r} needs the camera {'above' if view == 'above' else 'below'} "
@@ -334,6 +359,33 @@ class Renderer:
 
     def _ior_arg(self):
         return jnp.asarray(self.iors if self.chromatic else self.iors[0])
+
+    def _work(self, height):
+        """Budgets `(scene, mirrored, water)` for the current camera and water."""
+        from .raster import work_needed
+
+        def need(camera, vertices, faces):
+            return _budget(work_needed(project(camera, vertices), faces, width=camera.width,
+                                       height=camera.height))
+
+        vertices, faces = grid_mesh(height)
+        mirrored = mirror(self.camera)
+        reflected = self.above if self.view == "above" else self.mesh
+        return (need(self.camera, self.mesh.vertices, self.mesh.faces),
+                need(mirrored, reflected.vertices, reflected.faces),
+                need(self.camera, vertices, faces))
+
+    @property
+    def camera(self) -> Camera:
+        return self._camera
+
+    @camera.setter
+    def camera(self, camera: Camera) -> None:
+        """A new camera (same image size: no recompile unless the raster work outgrows the
+        budgets, re-measured then)."""
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a render.Camera, got {type(camera).__name__}")
+        self._camera = camera
 
     def plan(self, height) -> Plan:
         """The passes that frame `height` needs (see `render.planner`)."""
@@ -372,9 +424,15 @@ class Renderer:
             jax.block_until_ready(maps)
             timings["caustics"] = 1e3 * (time.perf_counter() - t0)
         t1 = time.perf_counter()
-        rgb = _frame_jit(height, self.scene, self.camera, self.mesh, self.above, maps,
-                         tuple(jnp.asarray(i, height.dtype) for i in self.iors), self._t_flat,
-                         self._frame, plan=plan)
+        iors = tuple(jnp.asarray(i, height.dtype) for i in self.iors)
+        args = (height, self.scene, self.camera, self.mesh, self.above, maps, iors, self._t_flat, self._frame)
+        if self._budgets is None:
+            self._budgets = self._work(height)
+        rgb, overflow = _frame_jit(*args, plan=plan, budgets=self._budgets)
+        if int(overflow):  # the camera or the waves moved beyond the budgets: measure, redo
+            self._budgets = self._work(height)
+            rgb, overflow = _frame_jit(*args, plan=plan, budgets=self._budgets)
+            assert not int(overflow), "rasteriser budgets from work_needed overflowed"
         if timings is not None:
             rgb.block_until_ready()
             timings["frame"] = 1e3 * (time.perf_counter() - t1)

@@ -110,7 +110,7 @@ def test_shading_gradients_against_finite_differences():
     # The shading path (lighting, materials) is smooth: check it against finite differences.
     scene = default_scene()
     r = renderer(scene, chromatic=False)
-    g = frame.gbuffer(r.camera, r.mesh, scene)
+    g, _ = frame.gbuffer(r.camera, r.mesh, scene)
     fr = jc.scene.light_frame(scene.light_dir, 1.333)
     maps = jnp.ones((scene.n_receivers, R, R)) * 1.1
 
