@@ -108,8 +108,12 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
     r = resolution
     valid = (scene.depth > 0) & (height[0, 0] == height[0, 0])
 
+    def hits(h, s, l, i, e):
+        return _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+
     def fields(h, s, l, i, e):
-        u, v, receiver, weight, entry = _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+        # Materialised once: XLA would otherwise recompute the ray casts in every consumer.
+        u, v, receiver, weight, entry = _floor._materialized(hits, valid, h, s, l, i, e)
         px, pz = to_pixels(u, v, r)
         return px, pz, _group_flux(receiver, weight, entry, s) / grid.spacing(r) ** 2
 

@@ -79,33 +79,35 @@ def march(env, scene, corner, t, entry, steps: int, refine: int):
         return d - depth, (u, v, du, dv)
 
     step = s_max / steps
-    zero = jnp.zeros_like(s_max)
 
-    def coarse(k, c):
-        lo, hi, flo, fhi, found, fprev = c
-        s = (k + 1) * step
-        fs = sg(f(s)[0])
-        new = (fs >= 0) & ~found
-        return (jnp.where(new, s - step, lo), jnp.where(new, s, hi), jnp.where(new, fprev, flo),
-                jnp.where(new, fs, fhi), found | new, fs)
+    # Loop carries are single arrays: with several outputs XLA CPU recomputes the texture
+    # lookups once per output (measured 5× slower per step).
+    def coarse(k, first):
+        return jnp.minimum(first, jnp.where(sg(f((k + 1) * step)[0]) >= 0, k, steps))
 
-    f0 = sg(f(zero)[0])
-    lo, hi, flo, fhi, found, _ = jax.lax.fori_loop(0, steps, coarse, (zero, s_max, f0, f0, f0 >= 0, f0))
+    first = jax.lax.fori_loop(0, steps, coarse, jnp.full(jnp.shape(s_max), steps, jnp.int32))
+    found = first < steps
+    hi = (jnp.minimum(first, steps - 1) + 1).astype(s_max.dtype) * step
+    lo = hi - step
     if refine == 0:
         s = hi
     else:
+        live = s_max.ravel()[0] == s_max.ravel()[0]  # true, and not a constant XLA could fold
         def secant(_, c):
             lo, hi, flo, fhi = c
             denom = fhi - flo
             sn = lo - flo * (hi - lo) / jnp.where(denom > 0, denom, 1.0)
             ok = (denom > 0) & (sn > lo) & (sn < hi)
             sn = jnp.where(ok, sn, 0.5 * (lo + hi))
-            fn = sg(f(sn)[0])
+            # Evaluated once into a buffer (a conditional XLA does not fuse across), not once
+            # per consumer below.
+            fn = jax.lax.cond(live, lambda x: sg(f(x)[0]), jnp.zeros_like, sn)
             above = fn < 0
-            return (jnp.where(above, sn, lo), jnp.where(above, hi, sn), jnp.where(above, fn, flo),
-                    jnp.where(above, fhi, fn))
+            return jnp.stack([jnp.where(above, sn, lo), jnp.where(above, hi, sn), jnp.where(above, fn, flo),
+                              jnp.where(above, fhi, fn)])
 
-        lo, hi, flo, fhi = jax.lax.fori_loop(0, refine, secant, (lo, hi, flo, fhi))
+        init = jnp.stack([lo, hi, sg(f(lo)[0]), sg(f(hi)[0])])
+        lo, hi, flo, fhi = jax.lax.fori_loop(0, refine, secant, init)
         denom = fhi - flo
         s_star = jnp.where(denom > 0, lo - flo * (hi - lo) / jnp.where(denom > 0, denom, 1.0), hi)
         s_star = sg(jnp.clip(s_star, lo, hi))
