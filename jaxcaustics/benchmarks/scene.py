@@ -37,7 +37,7 @@ BUDGET_S, QUICK_BUDGET_S = 1.5, 0.3
 COMPARE = 4
 """Box-downsampling factor of the maps compared with the photon reference."""
 NAIVE_STEPS = (8, 16, 50, 100)
-REFINED = ((2, 1), (4, 2), (8, 4))
+REFINED = ((2, 1), (4, 2), (8, 4), (16, 4))
 
 
 def _timeit(fn, budget, min_reps=3, max_reps=30):
@@ -143,6 +143,17 @@ def main(args) -> int:
                 per[nm] = (float(np.linalg.norm(a[mask] - ref[k][mask]) / mod), float(np.linalg.norm(a - ref[k]) / np.linalg.norm(ref[k])))
         errors[label] = per
         print(f"{label:22s} " + " ".join(f"{per[nm][0]:8.3%}/{per[nm][1]:7.3%}" if nm in per else f"{'-':>17s}" for nm in names))
+
+    # The flat-floor path's own error on the same waves and sun (bare pool: its floor map is
+    # floor_caustics shifted by the chart), for "at equal error".
+    pool_refs = [np.asarray(caustic_map_reference(surface, Scene(light_dir=default_scene().light_dir), resolution=r,
+                                                  photons_per_pixel=photons, seed=s)) for s in (0, 1)]
+    pool_ref = down(0.5 * (pool_refs[0] + pool_refs[1]))[0]
+    pool_fast = down(np.asarray(run(pool)))[0]
+    pool_lit = down(np.asarray(run(pool, height=jnp.zeros_like(h))) > 0.999)[0] == 1.0
+    pool_err = float(np.linalg.norm(pool_fast[pool_lit] - pool_ref[pool_lit]) / np.linalg.norm(pool_ref[pool_lit] - 1.0))
+    errors["bare pool exact (= floor_caustics), floor"] = pool_err
+    print(f"bare pool, exact (floor_caustics' floor): caustic error on lit floor texels {pool_err:.3%}")
 
     # Steps against error for the march (against exact intersection, all receivers).
     exact = np.asarray(run(scene))
