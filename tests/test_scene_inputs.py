@@ -124,3 +124,15 @@ def test_physics_changes_do_not_recompile():
     moved = eqx.tree_at(lambda sc: sc.sphere_centers, s, s.sphere_centers + 0.05)
     caustic_map(h + 0.001, moved, resolution=8, light_dir=(0.2, -1.0, 0.1), ior=1.34)
     assert _caustic_map_jit._cache_size() == before
+
+
+def test_mismatched_environment_and_scene_type():
+    s = default_scene()
+    h = jnp.zeros((8, 8))
+    env = environment_map(s, 8)
+    with pytest.raises(ValueError, match="another light_dir or ior"):
+        caustic_map(h, s, method="march", environment=env, light_dir=(0.0, -1.0, 0.0))
+    with pytest.raises(ValueError, match="another light_dir or ior"):
+        caustic_map(h, s, method="march", environment=env, ior=1.5)
+    with pytest.raises(TypeError, match="Scene"):
+        caustic_map(h, {"depth": 1.0})

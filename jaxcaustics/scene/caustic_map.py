@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import grid
-from .._checks import check_choice, check_square_field
+from .._checks import check_choice, check_square_field, concrete
 from .. import caustics as _floor  # (its helpers; a module import: caustics imports scene.intersect)
 from ..footprint import box_splat
 from ..optics import DEFAULT_IOR, check_ior, check_light_dir, flat_transmittance, transmit
@@ -148,6 +148,10 @@ def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environ
     if np.ndim(height) != 2:
         raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
     check_square_field("height", height)
+    from .scene import Scene
+
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
     light = scene.light_dir if light_dir is None else light_dir
     check_light_dir(light)
     check_ior(ior)
@@ -171,6 +175,12 @@ def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environ
         if (np.ndim(ior) == 0) != (len(shape) == 2):
             raise ValueError(f"environment has shape {shape}: it needs a leading channel axis of 3 "
                              "exactly when ior is a 3-vector (environment_map(scene, R, ior=ior))")
+        want = light_frame(jnp.asarray(light, jnp.result_type(float)), jnp.asarray(ior, jnp.result_type(float))).t0
+        have = environment.frame.t0
+        if all(concrete(a) is not None for a in (*want, *have)) and not np.allclose(
+                np.asarray(jnp.stack(have)), np.asarray(jnp.stack(want)), atol=1e-5):
+            raise ValueError("environment was built for another light_dir or ior than this call's: "
+                             "rebuild it with environment_map(scene, R, ior=ior, light_dir=light_dir)")
     height = jnp.asarray(height)
     if not jnp.issubdtype(height.dtype, jnp.floating):
         height = height.astype(jnp.result_type(float))
