@@ -18,7 +18,8 @@ On the default scene (the paper's pool and ball, sun from an angle) with `N²` w
 - steps against error for the march: naive (fixed steps, no refinement) and refined
   (`steps`, `refine`), error against the exact-intersection map (all receivers).
 
-Writes `<out>/scene.json`; prints the tables.
+Writes `<out>/scene.json`; prints the tables. `main(args)` reads `args.quick` and `args.out`
+(the `jaxcaustics bench` parser's); the `scene` choice is registered in `jaxcaustics.cli`.
 """
 
 from __future__ import annotations
