@@ -6,7 +6,7 @@
   one copy can disagree with weights computed in another. A conditional is a boundary XLA does
   not fuse across.
 - `scatter_add`: a flat scatter-add with in-bounds indices (callers guarantee them).
-- `cell_corners` / `cell_mean`: the four corners of every cell of an `(N+1, N+1)` lattice.
+- `cell_corners` / `cell_mean` / `cell_area`: the cells of an `(N+1, N+1)` corner lattice.
 """
 
 from __future__ import annotations
@@ -55,3 +55,12 @@ def cell_mean(c):
     """The mean of each cell's four corner values, `(N, N)`."""
     c00, c01, c10, c11 = cell_corners(c)
     return 0.25 * (c00 + c01 + c10 + c11)
+
+
+def cell_area(x, z):
+    """Signed area of each cell's quad (corners 00, 01, 11, 10) of `(N+1, N+1)` corner
+    positions `(x, z)`, `(N, N)` (half the cross product of the diagonals; positive for a grid
+    with x along columns and z along rows)."""
+    x00, x01, x10, x11 = cell_corners(x)
+    z00, z01, z10, z11 = cell_corners(z)
+    return 0.5 * ((x11 - x00) * (z10 - z01) - (x10 - x01) * (z11 - z00))

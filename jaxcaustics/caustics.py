@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
-from ._kernels import cell_corners, cell_mean, materialized
+from ._kernels import cell_area, cell_mean, materialized
 from ._splat import splat_cells
 from .footprint import box_splat
 from ._checks import (
@@ -88,14 +88,6 @@ def _refract_corners(height, depth, ior, light, fresnel: bool):
     return (floor_x, floor_z), (entry_x, entry_z), trans, hits
 
 
-def _cell_area(x, z):
-    """Signed area of each mesh cell's quad (corners 00, 01, 11, 10), `(N, N)` (shoelace)."""
-    x00, x01, x10, x11 = cell_corners(x)
-    z00, z01, z10, z11 = cell_corners(z)
-    # Half the cross product of the diagonals; positive for the rest grid.
-    return 0.5 * ((x11 - x00) * (z10 - z01) - (x10 - x01) * (z11 - z00))
-
-
 def _subdivide(corner_values, samples: int):
     """Bilinear refinement of an `(N+1, N+1)` corner lattice to `(N·samples+1, N·samples+1)`."""
     if samples == 1:
@@ -115,7 +107,7 @@ def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
     px = (fx + 1.0) / pixel - 0.5
     pz = (fz + 1.0) / pixel - 0.5
     # Beam cross-section of each cell in pixel areas; back-facing (self-shadowed) cells: none.
-    entry = jnp.maximum(_cell_area(ex, ez), 0.0) / (pixel * pixel)
+    entry = jnp.maximum(cell_area(ex, ez), 0.0) / (pixel * pixel)
     return px, pz, trans, jnp.where(hits, trans, 0.0), entry
 
 

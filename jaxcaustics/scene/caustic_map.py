@@ -41,9 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import grid
-from .._checks import check_choice, check_square_field
-from .. import caustics as _floor  # _cell_area (a module import: caustics imports scene.intersect)
-from .._kernels import cell_mean, materialized
+from .._checks import check_choice, check_square_field, concrete
+from .._kernels import cell_area, cell_mean, materialized
 from ..footprint import box_splat
 from ..optics import DEFAULT_IOR, check_ior, check_light_dir, flat_transmittance, transmit
 from ..surface import check_lit_surface, corner_slopes, normal_components
@@ -98,7 +97,7 @@ def _corner_hits(height, scene, light, ior, env, fresnel: bool, method: str, ste
     v = jnp.where(blocked, ez, v)
     receiver = jnp.where(blocked, blocked_by, jnp.where(lands, receiver, -1))
     weight = jnp.where(blocked, direct, jnp.where(lands, trans, 0.0))
-    entry = jnp.maximum(_floor._cell_area(ex, ez), 0.0)
+    entry = jnp.maximum(cell_area(ex, ez), 0.0)
     return u, v, receiver, weight, entry
 
 
@@ -109,8 +108,12 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
     r = resolution
     valid = (scene.depth > 0) & (height[0, 0] == height[0, 0])
 
+    def hits(h, s, l, i, e):
+        return _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+
     def fields(h, s, l, i, e):
-        u, v, receiver, weight, entry = _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+        # Materialised once: XLA would otherwise recompute the ray casts in every consumer.
+        u, v, receiver, weight, entry = materialized(hits, valid, h, s, l, i, e)
         px, pz = to_pixels(u, v, r)
         return px, pz, _group_flux(receiver, weight, entry, s) / grid.spacing(r) ** 2
 
@@ -145,6 +148,10 @@ def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environ
     if np.ndim(height) != 2:
         raise ValueError(f"height must be a 2-D (N, N) array, got shape {np.shape(height)}")
     check_square_field("height", height)
+    from .scene import Scene
+
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
     light = scene.light_dir if light_dir is None else light_dir
     check_light_dir(light)
     check_ior(ior)
@@ -168,6 +175,12 @@ def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environ
         if (np.ndim(ior) == 0) != (len(shape) == 2):
             raise ValueError(f"environment has shape {shape}: it needs a leading channel axis of 3 "
                              "exactly when ior is a 3-vector (environment_map(scene, R, ior=ior))")
+        want = light_frame(jnp.asarray(light, jnp.result_type(float)), jnp.asarray(ior, jnp.result_type(float))).t0
+        have = environment.frame.t0
+        if all(concrete(a) is not None for a in (*want, *have)) and not np.allclose(
+                np.asarray(jnp.stack(have)), np.asarray(jnp.stack(want)), atol=1e-5):
+            raise ValueError("environment was built for another light_dir or ior than this call's: "
+                             "rebuild it with environment_map(scene, R, ior=ior, light_dir=light_dir)")
     height = jnp.asarray(height)
     if not jnp.issubdtype(height.dtype, jnp.floating):
         height = height.astype(jnp.result_type(float))
