@@ -1,8 +1,10 @@
-"""render: the rasteriser and compositor built on jaxcaustics (cameras, z-buffer rasteriser).
+"""render: the rasteriser and compositor built on jaxcaustics.
 
 Cameras (`look_at`, `orthographic`, `mirror`, `project`, `pixel_ray`, `unproject_to_plane`),
-the rasteriser (`rasterize` → `Fragments` → `interpolate`) and meshes (`grid_mesh`, ...).
-The frame pipeline lands with the passes issue.
+the rasteriser (`rasterize` → `Fragments` → `interpolate`), meshes (`grid_mesh`, ...), shading
+(`render.shade`), and the frame pipeline (`render_frame`, `Renderer`, `default_camera`, the
+pass planner `Plan`) with its output encoding (`render.output`). The browser viewer is
+`render.viewer`.
 """
 
 from .camera import (
@@ -33,3 +35,10 @@ from .raster import (
     rasterize_clip as rasterize_clip,
     work_needed as work_needed,
 )
+from .frame import (
+    DISPERSION as DISPERSION,
+    Renderer as Renderer,
+    default_camera as default_camera,
+    render_frame as render_frame,
+)
+from .planner import Plan as Plan

@@ -200,7 +200,8 @@ def test_defaults_follow_x64_at_call_time():
 def test_no_jax_arrays_built_at_import():
     code = (
         "import jaxcaustics, jaxcaustics.water, jaxcaustics.drops, jaxcaustics.metrics, inverse, "
-        "inverse.drops, inverse.freeform, inverse.targets, inverse.config\n"
+        "inverse.drops, inverse.freeform, inverse.targets, inverse.config, jaxcaustics.scene, render, "
+        "render.frame, render.viewer.frame_renderer, render.viewer.server\n"
         "from jax._src import xla_bridge\n"
         "print(xla_bridge.backends_are_initialized())"
     )

@@ -27,10 +27,11 @@ DEFAULT_SUN = (0.3, -1.0, 0.2)
 
 POOL_RECEIVERS = ("floor", "wall -x", "wall +x", "wall -z", "wall +z")
 
-_TILE = Material((0.85, 0.9, 0.95), 0.1, 20.0)
-_WALL = Material((0.7, 0.85, 0.95), 0.1, 20.0)
-_BALL = Material((0.9, 0.2, 0.15), 0.5, 60.0)
-_MESH = Material((0.6, 0.6, 0.6), 0.2, 30.0)
+# Default materials as `Material` arguments (built at call time: no arrays at import).
+_TILE = ((0.85, 0.9, 0.95), 0.1, 20.0)
+_WALL = ((0.7, 0.85, 0.95), 0.1, 20.0)
+_BALL = ((0.9, 0.2, 0.15), 0.5, 60.0)
+_MESH = ((0.6, 0.6, 0.6), 0.2, 30.0)
 
 
 class Scene(eqx.Module):
@@ -114,7 +115,8 @@ class Scene(eqx.Module):
             relief = jnp.asarray(relief)
         n_receivers = (len(POOL_RECEIVERS) if pool else 0) + radii.size + len(tris)
         if materials is None:
-            materials = ([_TILE] + [_WALL] * 4 if pool else []) + [_BALL] * radii.size + [_MESH] * len(tris)
+            specs = ([_TILE] + [_WALL] * 4 if pool else []) + [_BALL] * radii.size + [_MESH] * len(tris)
+            materials = [Material(*spec) for spec in specs]
         materials = list(materials)
         if len(materials) != n_receivers or not all(isinstance(m, Material) for m in materials):
             raise ValueError(f"materials must be {n_receivers} Material objects (one per receiver), got {len(materials)}")
