@@ -1,7 +1,8 @@
 """The viewer in a real browser: headless Chromium (the distribution's) driven by Playwright.
 
 Opens the page, waits for frames, clicks the water, checks that the frames change around the
-clicked point (and not far from it), and writes a screenshot of the page to docs/viewer.png.
+clicked point (and not far from it), and takes a screenshot of the page (kept where
+`JAXCAUSTICS_VIEWER_SCREENSHOT` says, e.g. `docs/viewer.png` for the README).
 """
 
 from __future__ import annotations
@@ -23,10 +24,9 @@ from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer  # noqa: E402
 from viewer_support import ServerThread, fake_fitter  # noqa: E402
 
-#: Where the README's screenshot goes (`JAXCAUSTICS_VIEWER_SCREENSHOT` redirects it, e.g. to a
-#: CI artifact, so that a test run need not touch the tracked file).
-SCREENSHOT = Path(os.environ.get("JAXCAUSTICS_VIEWER_SCREENSHOT")
-                  or Path(__file__).resolve().parent.parent / "docs" / "viewer.png")
+#: Where the screenshot is kept (`None`: the test's temporary folder, so that a test run never
+#: touches the tracked `docs/viewer.png`).
+SCREENSHOT = os.environ.get("JAXCAUSTICS_VIEWER_SCREENSHOT")
 FRAME = 256
 
 
@@ -106,9 +106,10 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
                 canvas.click(position={"x": fx * box["width"], "y": fy * box["height"]})
                 time.sleep(0.25)
             page.wait_for_function(f"window.viewer.frames >= {frames + 30}", timeout=20000)
-            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT))  # for the README, before the stand-in fit
-            assert SCREENSHOT.stat().st_size > 10000
+            shot = Path(SCREENSHOT) if SCREENSHOT else tmp_path / "viewer.png"
+            shot.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(shot))  # for the README, before the stand-in fit
+            assert shot.stat().st_size > 10000
 
             # Save frame: the browser downloads the PNG the server sends.
             with page.expect_download() as download:
