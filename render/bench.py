@@ -2,8 +2,9 @@
 
 `python -m render.bench [--size 512] [--water 256] [--repeats 15] [--method spans bbox]`
 prints, per method: the work (rows and pixel candidates; the budgets are set to them plus a
-margin), compile times apart, and the median (and min) run time after warm-up of `rasterize`
-and of `interpolate` for three attributes (position, normal, uv: 8 channels), float32.
+margin), compile times apart, and the median (and min) wall time after warm-up of `rasterize`
+and of `interpolate` for three attributes (position, normal, uv: 8 channels), float32, with the
+median process CPU time beside it (steadier than wall time when the machine is shared).
 """
 
 from __future__ import annotations
@@ -42,12 +43,14 @@ def default_scene(water: int = 256):
 
 
 def _time(fn, repeats):
-    times = []
+    """Median and min wall time, and median process CPU time (steadier on a shared machine), s."""
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), min(times)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(times), min(times), statistics.median(cpu)
 
 
 def _round_up(n: int, quantum: int = 16384) -> int:
@@ -80,14 +83,14 @@ def main(argv=None) -> None:
         t0 = time.perf_counter()
         jax.block_until_ready(interpolate(attrs, faces_j, frag))
         compile_interp = time.perf_counter() - t0
-        med, best = _time(run, args.repeats)
-        imed, ibest = _time(lambda: interpolate(attrs, faces_j, frag), args.repeats)
+        med, best, cpu = _time(run, args.repeats)
+        imed, ibest, icpu = _time(lambda: interpolate(attrs, faces_j, frag), args.repeats)
         print(f"method={method:5s} rows={rows} candidates={frags} (budgets {max_rows}, {max_fragments}) "
               f"covered={int(frag.covered.sum())} overflow={int(frag.overflow)}")
-        print(f"  rasterize   median {med * 1e3:7.1f} ms  min {best * 1e3:7.1f} ms  (first call incl. compile "
-              f"{compile_raster:.1f} s)")
-        print(f"  interpolate median {imed * 1e3:7.1f} ms  min {ibest * 1e3:7.1f} ms  (8 channels; first call "
-              f"{compile_interp:.1f} s)")
+        print(f"  rasterize   median {med * 1e3:7.1f} ms  min {best * 1e3:7.1f} ms  cpu {cpu * 1e3:7.1f} ms  "
+              f"(first call incl. compile {compile_raster:.1f} s)")
+        print(f"  interpolate median {imed * 1e3:7.1f} ms  min {ibest * 1e3:7.1f} ms  cpu {icpu * 1e3:7.1f} ms  "
+              f"(8 channels; first call {compile_interp:.1f} s)")
 
 
 if __name__ == "__main__":

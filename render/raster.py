@@ -131,11 +131,12 @@ def _no_clipping(p):
 
 
 def _clip_triangles(clip, faces):
-    """Clip-space triangles `(4, 3, F)` of `faces`, near-clipped (`lax.cond`: skipped when not needed)."""
+    """`_clip_near_soa` of the triangles `faces` (skipped by a `lax.cond` when no vertex is behind
+    the near plane), and `()` bool: whether clipping was needed."""
     comps = clip.T  # (4, V): gather single columns (row gathers are slow on XLA CPU)
     p = jnp.stack([jnp.stack([comps[c][faces[:, k]] for k in range(3)]) for c in range(4)])  # (4, 3, F)
-    needed = jnp.any(p[2] + p[3] < 0)
-    return lax.cond(needed, _clip_near_soa, _no_clipping, p)
+    needed = jnp.any(comps[2] + comps[3] < 0)  # any vertex behind the near plane (used or not)
+    return (*lax.cond(needed, _clip_near_soa, _no_clipping, p), needed)
 
 
 def clip_near(tri_clip):
@@ -332,15 +333,15 @@ def _visibility(sub, valid, width, height, method, max_rows, max_fragments):
     return winner, over_rows + over_px
 
 
-def _resolve(winner, sub, bary, width, height):
+def _resolve(winner, sub, bary, clipped, width, height):
     """Per pixel: sub-triangle hit, perspective-correct barycentrics (original triangle), NDC depth."""
     n_sub = sub.shape[-1]
     hit = winner < n_sub
     x, y, z = _screen(sub, width, height)  # (3, S)
-    cols = [x, y, z, 1 / jnp.where(sub[3] == 0, 1.0, sub[3]), bary.reshape(9, n_sub)]
-    table = jnp.concatenate(cols, axis=0)  # (21, S): x, y, z, 1/w per corner, then weights
+    cols = [x, y, z, 1 / jnp.where(sub[3] == 0, 1.0, sub[3])]
+    table = jnp.concatenate(cols, axis=0)  # (12, S): x, y, z, 1/w per corner
     # Empty pixels see a harmless stand-in triangle (no NaN in values or gradients).
-    stand_in = [0, 2, 0, 0, 0, 2, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 0, 0, 0, 1]
+    stand_in = [0, 2, 0, 0, 0, 2, 0, 0, 0, 1, 1, 1]
     k = jnp.where(hit, winner, 0)
     t = [jnp.where(hit, table[c][k], v) for c, v in enumerate(stand_in)]
     flat = jnp.arange(height * width)
@@ -354,8 +355,13 @@ def _resolve(winner, sub, bary, width, height):
     persp = [lam[k] * t[9 + k] for k in range(3)]
     norm = persp[0] + persp[1] + persp[2]
     persp = [v / norm for v in persp]
-    # bary table column 12 + 3·k + m: corner k's weight of original vertex m.
-    out = jnp.stack([sum(persp[k] * t[12 + 3 * k + m] for k in range(3)) for m in range(3)], axis=-1)
+
+    def through_clipping(persp, bary, k):  # sub-corner k's weight of original vertex m: bary[k, m]
+        w = [[bary[c, m][k] for m in range(3)] for c in range(3)]
+        return jnp.stack([sum(persp[c] * w[c][m] for c in range(3)) for m in range(3)], axis=-1)
+
+    # Without clipping every sub-triangle is its triangle (identity weights): skip the gathers.
+    out = lax.cond(clipped, through_clipping, lambda p, b, k: jnp.stack(p, axis=-1), persp, bary, k)
     depth = lam[0] * t[6] + lam[1] * t[7] + lam[2] * t[8]
     return hit, jnp.where(hit[:, None], out, 0.0), jnp.where(hit, depth, jnp.inf)
 
@@ -395,9 +401,9 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     rows_default, frag_default = default_budgets(faces.shape[0], width, height)
     max_rows = rows_default if max_rows is None else max_rows
     max_fragments = frag_default if max_fragments is None else max_fragments
-    sub, bary, valid = _clip_triangles(clip, faces)
+    sub, bary, valid, clipped = _clip_triangles(clip, faces)
     winner, overflow = _visibility(lax.stop_gradient(sub), valid, width, height, method, max_rows, max_fragments)
-    hit, bary, depth = _resolve(winner, sub, bary, width, height)
+    hit, bary, depth = _resolve(winner, sub, bary, clipped, width, height)
     face = jnp.where(hit, winner % faces.shape[0], -1)
     face, bary, depth = face.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
     return Fragments(face, bary, depth, overflow.astype(jnp.int32))
@@ -425,13 +431,13 @@ def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_row
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _rows_needed(clip, faces, *, width, height):
-    sub, _, valid = _clip_triangles(clip, faces)
+    sub, _, valid, _ = _clip_triangles(clip, faces)
     return jnp.sum(_triangle_setup(sub, valid, width, height)["rows"])
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows"))
 def _fragments_needed(clip, faces, *, width, height, method, max_rows):
-    sub, _, valid = _clip_triangles(clip, faces)
+    sub, _, valid, _ = _clip_triangles(clip, faces)
     tri = _triangle_setup(sub, valid, width, height)
     owner, local, row_ok, _ = _expand(tri["rows"], max_rows)
     return jnp.sum(_row_spans(tri, owner, local, row_ok, method, width)[1])
