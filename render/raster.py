@@ -3,8 +3,9 @@
 Pipeline (every stage vectorised over triangles, no Python loop over triangles or pixels):
 
 1. **Near-plane clipping** in homogeneous space (`z + w ≥ 0`): each triangle becomes at most two
-   sub-triangles (fixed-size arrays, `2F` slots); triangles wholly behind the near plane are
-   dropped. A crossing edge's new vertex is always computed from its inside end to its outside
+   sub-triangles (fixed-size arrays: `F` first pieces plus `max_clipped` compacted second
+   pieces); triangles wholly behind the near plane are dropped; when no vertex is behind the
+   plane a `lax.cond` skips the clipping work. A crossing edge's new vertex is always computed from its inside end to its outside
    end, so both triangles sharing the edge get bit-identical points.
 2. **Work expansion** by prefix sums (`_expand`): each sub-triangle owns the rows of its
    bounding box, each row the pixels of a conservative span (`method="spans"`) or of the whole
@@ -50,8 +51,9 @@ class Fragments(eqx.Module):
       world-space (and clip-space) positions.
     - `depth`: `(H, W)` NDC depth `z/w` in [−1, 1] (near → −1), `+inf` where none.
       `render.linear_depth(camera, depth)` converts it to world units.
-    - `overflow`: `()` int32, rows plus pixel candidates that exceeded the static budgets
-      (0 when the image is complete; otherwise raise `max_rows`/`max_fragments`).
+    - `overflow`: `()` int32, rows, pixel candidates and clipped second pieces that exceeded the
+      static budgets (0 when the image is complete; otherwise raise `max_rows`,
+      `max_fragments` or `max_clipped`).
     """
 
     triangle_id: jnp.ndarray
@@ -79,12 +81,16 @@ def _select(conds, values, default):
     return out
 
 
-def _clip_near_soa(p):
+def _clip_near_soa(p, n_second: int):
     """Near-plane clipping of `p` `(4, 3, F)` (component, corner, triangle) clip coordinates.
 
-    **Returns:** `(sub, bary, valid)`: `(4, 3, 2F)` sub-triangle clip coordinates (sub-triangle
-    `s·F + f` is piece `s` of triangle `f`), `(3, 3, 2F)` sub-vertex weights (corner, original
-    vertex) and `(2F,)` bool.
+    A triangle with one vertex behind the plane becomes a quad: its second piece goes to one of
+    `n_second` extra slots (compacted in face order).
+
+    **Returns:** `(sub, bary, valid, face, overflow)` for `S = F + n_second` sub-triangles:
+    `(4, 3, S)` clip coordinates (sub-triangle `f < F` is the first piece of face `f`),
+    `(3, 3, S)` sub-vertex weights (corner, original vertex), `(S,)` bool, `(S,)` int32 source
+    face, and `()` int32 second pieces that found no slot.
     """
     n = p.shape[-1]
     d = p[2] + p[3]  # (3, F) signed distance to the near plane z + w = 0
@@ -115,47 +121,65 @@ def _clip_near_soa(p):
         conds = [k & (r == slot + 1) for k, r in zip(keep, ranks)]
         poly.append(_select(conds, points, points[0]))
         poly_w.append(_select(conds, weights, weights[0]))
-    fan = ((0, 1, 2), (0, 2, 3))
-    sub = jnp.concatenate([jnp.stack([poly[c] for c in tri], axis=1) for tri in fan], axis=-1)
-    bary = jnp.concatenate([jnp.stack([poly_w[c] for c in tri], axis=0) for tri in fan], axis=-1)
-    valid = jnp.concatenate([rank >= 3, rank == 4])
-    return sub, bary, valid
+    quad = rank == 4
+    pos = _scan(jnp.add, quad.astype(jnp.int32)) - 1
+    owner = jnp.full((n_second,), n, jnp.int32).at[jnp.where(quad, pos, n_second)].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop")
+    has_second = owner < n
+    o = jnp.minimum(owner, n - 1)
+    second = jnp.stack([jnp.stack([poly[c][comp][o] for c in (0, 2, 3)]) for comp in range(4)])
+    second_w = jnp.stack([jnp.stack([poly_w[c][m][o] for m in range(3)]) for c in (0, 2, 3)])
+    sub = jnp.concatenate([jnp.stack(poly[:3], axis=1), second], axis=-1)
+    bary = jnp.concatenate([jnp.stack(poly_w[:3]), second_w], axis=-1)
+    valid = jnp.concatenate([rank >= 3, has_second])
+    face = jnp.concatenate([jnp.arange(n, dtype=jnp.int32), o])
+    return sub, bary, valid, face, jnp.maximum(jnp.sum(quad) - n_second, 0).astype(jnp.int32)
 
 
-def _no_clipping(p):
+def _no_clipping(p, n_second: int):
     """`_clip_near_soa` when no vertex is behind the near plane: the triangles themselves."""
     n = p.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype)[:, :, None], (3, 3, n))
-    return (jnp.concatenate([p, p], axis=-1), jnp.concatenate([eye, eye], axis=-1),
-            jnp.concatenate([jnp.ones((n,), bool), jnp.zeros((n,), bool)]))
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype)[:, :, None], (3, 3, n + n_second))
+    face = jnp.concatenate([jnp.arange(n, dtype=jnp.int32), jnp.zeros((n_second,), jnp.int32)])
+    return (jnp.concatenate([p, p[..., :1].repeat(n_second, axis=-1)], axis=-1), eye,
+            jnp.concatenate([jnp.ones((n,), bool), jnp.zeros((n_second,), bool)]), face, jnp.int32(0))
 
 
-def _clip_triangles(clip, faces):
+def _clip_triangles(clip, faces, n_second: int):
     """`_clip_near_soa` of the triangles `faces` (skipped by a `lax.cond` when no vertex is behind
     the near plane), and `()` bool: whether clipping was needed."""
     comps = clip.T  # (4, V): gather single columns (row gathers are slow on XLA CPU)
     p = jnp.stack([jnp.stack([comps[c][faces[:, k]] for k in range(3)]) for c in range(4)])  # (4, 3, F)
     needed = jnp.any(comps[2] + comps[3] < 0)  # any vertex behind the near plane (used or not)
-    return (*lax.cond(needed, _clip_near_soa, _no_clipping, p), needed)
+    clip_fn = functools.partial(_clip_near_soa, n_second=n_second)
+    return (*lax.cond(needed, clip_fn, functools.partial(_no_clipping, n_second=n_second), p), needed)
 
 
-def clip_near(tri_clip):
+def default_max_clipped(num_faces: int) -> int:
+    """Default slots for second pieces of near-clipped triangles: all faces up to 1024, else F/8."""
+    return min(num_faces, max(1024, num_faces // 8))
+
+
+def clip_near(tri_clip, max_clipped: int | None = None):
     """Clip triangles against the near plane `z + w ≥ 0` in homogeneous space.
 
-    **Arguments:** `tri_clip` `(F, 3, 4)` clip coordinates of each triangle's vertices.
+    **Arguments:** `tri_clip` `(F, 3, 4)` clip coordinates of each triangle's vertices;
+    `max_clipped` (static) slots for the second piece of triangles with one vertex behind the
+    plane (default `default_max_clipped(F)`).
 
-    **Returns:** `(sub_clip, sub_bary, valid)`: `(F, 2, 3, 4)` clip coordinates of up to two
-    sub-triangles per triangle, `(F, 2, 3, 3)` each sub-vertex's barycentric coordinates with
-    respect to the original triangle (clip-space weights), and `(F, 2)` bool. A triangle wholly
-    in front keeps its vertices exactly (sub-triangle 0, identity weights); a crossing edge's new
-    vertex is computed from its inside end, so neighbours sharing the edge agree bit for bit.
+    **Returns:** `(sub_clip, sub_bary, valid, face, overflow)` for `S = F + max_clipped`
+    sub-triangles: `(S, 3, 4)` clip coordinates, `(S, 3, 3)` each sub-vertex's barycentric
+    coordinates with respect to its original triangle (clip-space weights), `(S,)` bool, `(S,)`
+    int32 source face, `()` int32 second pieces without a slot. Sub-triangle `f < F` is face f's
+    first piece; a face wholly in front keeps its vertices exactly (identity weights). A
+    crossing edge's new vertex is computed from its inside end, so neighbours sharing the edge
+    agree bit for bit; faces wholly behind the plane are invalid.
     """
     tri_clip = jnp.asarray(tri_clip)
     n = tri_clip.shape[0]
-    sub, bary, valid = _clip_near_soa(jnp.moveaxis(tri_clip, -1, 0).swapaxes(1, 2))
-    sub = sub.reshape(4, 3, 2, n).transpose(3, 2, 1, 0)
-    bary = bary.reshape(3, 3, 2, n).transpose(3, 2, 0, 1)
-    return sub, bary, valid.reshape(2, n).T
+    n_second = default_max_clipped(n) if max_clipped is None else max_clipped
+    sub, bary, valid, face, overflow = _clip_near_soa(jnp.transpose(tri_clip, (2, 1, 0)), n_second)
+    return jnp.transpose(sub, (2, 1, 0)), jnp.transpose(bary, (2, 0, 1)), valid, face, overflow
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -374,9 +398,11 @@ def default_budgets(num_faces: int, width: int, height: int) -> tuple[int, int]:
     return 3 * num_faces + 16 * height, 3 * num_faces + 4 * width * height
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows", "max_fragments"))
+@functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows", "max_fragments",
+                                             "max_clipped"))
 def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans",
-                   max_rows: int | None = None, max_fragments: int | None = None) -> Fragments:
+                   max_rows: int | None = None, max_fragments: int | None = None,
+                   max_clipped: int | None = None) -> Fragments:
     """Rasterise triangles given in clip space (the nvdiffrast-style primitive).
 
     **Arguments:**
@@ -386,6 +412,8 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     - `method` (static): `"spans"` (each row of a triangle's bounding box narrowed to a
       conservative span, default) or `"bbox"` (whole bounding-box rows).
     - `max_rows`, `max_fragments` (static): work budgets, see `default_budgets`.
+    - `max_clipped` (static): slots for second pieces of near-clipped triangles, see
+      `default_max_clipped`.
 
     **Returns:** `Fragments` for an `(height, width)` image. Barycentrics and depth are
     differentiable with respect to `clip` for fixed coverage; coverage is not.
@@ -401,23 +429,25 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     rows_default, frag_default = default_budgets(faces.shape[0], width, height)
     max_rows = rows_default if max_rows is None else max_rows
     max_fragments = frag_default if max_fragments is None else max_fragments
-    sub, bary, valid, clipped = _clip_triangles(clip, faces)
+    n_second = default_max_clipped(faces.shape[0]) if max_clipped is None else max_clipped
+    sub, bary, valid, sub_face, over_clip, clipped = _clip_triangles(clip, faces, n_second)
     winner, overflow = _visibility(lax.stop_gradient(sub), valid, width, height, method, max_rows, max_fragments)
+    overflow = overflow + over_clip
     hit, bary, depth = _resolve(winner, sub, bary, clipped, width, height)
-    face = jnp.where(hit, winner % faces.shape[0], -1)
+    face = jnp.where(hit, sub_face[jnp.where(hit, winner, 0)], -1)
     face, bary, depth = face.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
     return Fragments(face, bary, depth, overflow.astype(jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("method", "max_rows", "max_fragments"))
+@functools.partial(jax.jit, static_argnames=("method", "max_rows", "max_fragments", "max_clipped"))
 def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_rows: int | None = None,
-              max_fragments: int | None = None) -> Fragments:
+              max_fragments: int | None = None, max_clipped: int | None = None) -> Fragments:
     """Rasterise a triangle mesh seen by `camera` into a `(camera.height, camera.width)` image.
 
     **Arguments:**
     - `camera`: a `render.Camera`.
     - `vertices`: `(V, 3)` world positions; `faces`: `(F, 3)` int vertex indices.
-    - `method`, `max_rows`, `max_fragments`: as for `rasterize_clip`.
+    - `method`, `max_rows`, `max_fragments`, `max_clipped`: as for `rasterize_clip`.
 
     **Returns:** `Fragments`. Triangles are two-sided; near-plane clipping, z-buffered.
     """
@@ -425,19 +455,19 @@ def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_row
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
     return rasterize_clip(project(camera, vertices), faces, width=camera.width, height=camera.height,
-                          method=method, max_rows=max_rows, max_fragments=max_fragments)
+                          method=method, max_rows=max_rows, max_fragments=max_fragments, max_clipped=max_clipped)
 
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _rows_needed(clip, faces, *, width, height):
-    sub, _, valid, _ = _clip_triangles(clip, faces)
+    sub, _, valid, _, _, _ = _clip_triangles(clip, faces, default_max_clipped(faces.shape[0]))
     return jnp.sum(_triangle_setup(sub, valid, width, height)["rows"])
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows"))
 def _fragments_needed(clip, faces, *, width, height, method, max_rows):
-    sub, _, valid, _ = _clip_triangles(clip, faces)
+    sub, _, valid, _, _, _ = _clip_triangles(clip, faces, default_max_clipped(faces.shape[0]))
     tri = _triangle_setup(sub, valid, width, height)
     owner, local, row_ok, _ = _expand(tri["rows"], max_rows)
     return jnp.sum(_row_spans(tri, owner, local, row_ok, method, width)[1])

@@ -282,6 +282,15 @@ def test_mesh_through_the_near_plane_is_watertight():
     assert count.max() == 1
     assert on_grid.sum() > 200
     assert np.all(count[on_grid & (dist > 0.31)] == 1)
+    # Second pieces of clipped quads live in `max_clipped` slots: too few are reported.
+    behind = np.asarray(clip[:, 2] + clip[:, 3] < 0)[faces].sum(-1)
+    quads = int(np.sum(behind == 1))
+    assert quads >= 2
+    full = render.rasterize_clip(clip, faces, width=32, height=32)
+    exact = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads)
+    short = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads - 1)
+    assert int(full.overflow) == 0 and int(exact.overflow) == 0 and int(short.overflow) == 1
+    assert np.array_equal(np.asarray(exact.triangle_id), np.asarray(full.triangle_id))
 
 
 def test_mirrored_render_is_the_reflected_scene():
