@@ -28,6 +28,7 @@ from .raster import (
     Fragments as Fragments,
     clip_near as clip_near,
     default_budgets as default_budgets,
+    default_max_clipped as default_max_clipped,
     interpolate as interpolate,
     rasterize as rasterize,
     rasterize_clip as rasterize_clip,
