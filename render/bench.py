@@ -1,6 +1,6 @@
 """Rasteriser benchmark: the 256² water mesh, a box pool and an icosphere ball at 512×512.
 
-`python -m render.bench [--size 512] [--water 256] [--repeats 15] [--method spans bbox]`
+`python -m render.bench [--size 512] [--water 256] [--repeats 15] [--method spans bbox] [--view above|low]`
 prints, per method: the work (rows and pixel candidates; the budgets are set to them plus a
 margin), compile times apart, and the median (and min) wall time after warm-up of `rasterize`
 and of `interpolate` for three attributes (position, normal, uv: 8 channels), float32, with the
@@ -63,15 +63,19 @@ def main(argv=None) -> None:
     ap.add_argument("--water", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--method", nargs="+", default=["spans", "bbox"])
+    ap.add_argument("--view", choices=("above", "low"), default="above",
+                    help="above: the pool from outside; low: eye inside the pool just over the water "
+                         "(part of the mesh is behind the camera: near-plane clipping runs)")
     args = ap.parse_args(argv)
     verts, faces, normals, uv = default_scene(args.water)
-    cam = look_at((0.0, 1.7, 2.4), (0.0, -0.45, 0.0), fov_y_deg=45.0, width=args.size, height=args.size,
-                  near=0.05, far=20.0)
+    eye, target = ((0.0, 1.7, 2.4), (0.0, -0.45, 0.0)) if args.view == "above" else ((0.1, 0.12, 0.6), (0.2, -0.3, -1.0))
+    cam = look_at(eye, target, fov_y_deg=45.0 if args.view == "above" else 70.0, width=args.size,
+                  height=args.size, near=0.05, far=20.0)
     cam = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), cam)
     verts_j, faces_j = jnp.asarray(verts), jnp.asarray(faces)
     attrs = jnp.asarray(np.concatenate([verts, normals, uv], axis=1))
     print(f"scene: {len(faces)} triangles ({2 * (args.water - 1) ** 2} water, 10 pool, 1280 ball), "
-          f"{len(verts)} vertices, image {args.size}x{args.size}, {jax.devices()[0].platform}, "
+          f"{len(verts)} vertices, image {args.size}x{args.size}, view {args.view}, {jax.devices()[0].platform}, "
           f"{jax.config.jax_enable_x64 and 'x64' or 'float32'}")
     for method in args.method:
         rows, frags = work_needed(project(cam, verts_j), faces_j, width=cam.width, height=cam.height, method=method)
