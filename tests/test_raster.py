@@ -282,6 +282,15 @@ def test_mesh_through_the_near_plane_is_watertight():
     assert count.max() == 1
     assert on_grid.sum() > 200
     assert np.all(count[on_grid & (dist > 0.31)] == 1)
+    # Second pieces of clipped quads live in `max_clipped` slots: too few are reported.
+    behind = np.asarray(clip[:, 2] + clip[:, 3] < 0)[faces].sum(-1)
+    quads = int(np.sum(behind == 1))
+    assert quads >= 2
+    full = render.rasterize_clip(clip, faces, width=32, height=32)
+    exact = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads)
+    short = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads - 1)
+    assert int(full.overflow) == 0 and int(exact.overflow) == 0 and int(short.overflow) == 1
+    assert np.array_equal(np.asarray(exact.triangle_id), np.asarray(full.triangle_id))
 
 
 def test_mirrored_render_is_the_reflected_scene():
@@ -353,3 +362,14 @@ def test_grid_mesh_shapes_and_placement():
         render.rasterize_clip(np.zeros((3, 4)), np.zeros((2, 4), int), width=4, height=4)
     with pytest.raises(ValueError, match="method"):
         render.rasterize_clip(np.zeros((3, 4)), np.zeros((1, 3), int), width=4, height=4, method="tiles")
+
+
+def test_new_camera_or_vertices_do_not_recompile():
+    cam, verts, faces, _ = _perspective_scene()
+    render.rasterize(cam, verts, faces)
+    before = render.rasterize._cache_size()
+    other = render.look_at((-0.5, 0.9, 2.0), (0.1, -0.2, 0.0), fov_y_deg=40.0, width=cam.width, height=cam.height,
+                           near=0.2, far=5.0)
+    frag = render.rasterize(other, verts + 0.05, faces)
+    assert render.rasterize._cache_size() == before
+    assert np.asarray(frag.covered).sum() > 100
