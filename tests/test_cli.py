@@ -301,15 +301,18 @@ def test_registry_lists_commands_and_benchmarks():
 
     commands = {ep.name: ep.value for ep in entry_points(group=cli.COMMANDS)}
     assert commands == {"simulate": "jaxcaustics.cli:add_simulate", "bench": "jaxcaustics.cli:add_bench",
-                        "fit": "inverse.cli:add_parser"}
+                        "fit": "inverse.cli:add_parser", "render": "render.cli:add_parser",
+                        "view": "render.viewer.cli:add_parser"}
     benchmarks = {ep.name: ep.value for ep in entry_points(group=cli.BENCHMARKS)}
     assert benchmarks == {"water": "jaxcaustics.benchmarks.water:main",
                           "caustics": "jaxcaustics.benchmarks.caustics:main",
-                          "inverse": "inverse.bench:main"}
+                          "inverse": "inverse.bench:main",
+                          "scene": "jaxcaustics.benchmarks.scene:main",
+                          "render": "render.bench_frame:main"}
     sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
-    assert set(sub.choices) == {"simulate", "bench", "fit"}
+    assert set(sub.choices) == {"simulate", "bench", "fit", "render", "view"}
     bench = next(a for a in sub.choices["bench"]._actions if a.dest == "what")
-    assert set(bench.choices) == {"water", "caustics", "inverse"}
+    assert set(bench.choices) == {"water", "caustics", "inverse", "scene", "render"}
 
 
 def test_broken_plugin_does_not_break_the_others(monkeypatch, capsys):

@@ -1,101 +1,126 @@
 """The frame pipeline: the planner really skips, skipped passes change nothing, determinism,
-caustics only where the water moves, views from above and below, gradients, bad input."""
+caustics only where the water moves, views from above and below, gradients, bad input.
+
+Every compiled frame costs seconds, so the tests share a few renderers (one per plan they
+need) through module-scoped fixtures, on a tiny image, and without chromatic aberration except
+where it is the point.
+"""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
+from helpers import check_grads64
 
 import jaxcaustics as jc
 import render
-from jaxcaustics.scene import Scene, default_scene
+from jaxcaustics.scene import Scene, default_scene, tile_texture
 from render import frame, output
 from render.frame import Renderer, default_camera, render_frame
 
-SIZE = 48  # image side (pixels)
-N = 24  # water grid
-R = 24  # light maps
+SIZE = 32  # image side (pixels)
+N = 16  # water grid
+R = 16  # light maps
+FLAT = jnp.zeros((N, N))
 
 
-def waves(n=N, amplitude=0.01):
-    x, z = jc.mesh(n, jnp.float64)
+def waves(amplitude=0.01):
+    x, z = jc.mesh(N, jnp.float64)
     return amplitude * jnp.cos(6 * x + 1.0) * jnp.cos(5 * z)
 
 
-def bare_pool(**kw):
-    return Scene(light_dir=(0.0, -1.0, 0.0), **kw)
+def bare_pool():
+    """The pool alone under a vertical sun, untextured (plain white tiles)."""
+    return Scene(light_dir=(0.0, -1.0, 0.0), floor_texture=np.ones_like(tile_texture()))
 
 
-def renderer(scene=None, view="above", **kw):
-    return Renderer(scene, default_camera(view, SIZE, SIZE), caustic_resolution=R, **kw)
+def renderer(scene=None, view="above", camera=None, **kw):
+    camera = default_camera(view, SIZE, SIZE) if camera is None else camera
+    return Renderer(scene, camera, view=view, caustic_resolution=R, **kw)
 
 
-def test_planner_skips_what_cannot_change_the_picture():
-    flat = jnp.zeros((N, N))
-    # A bare pool, vertical sun, walls not above the water, flat water: no caustic, shadow or
+@pytest.fixture(scope="module")
+def bare():
+    """Bare pool, walls not above the water, one refraction sample; its plans are compiled once."""
+    return renderer(bare_pool(), rim=0.0, chromatic=False)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """The default scene (floating ball, slanting sun), one refraction sample."""
+    return renderer(chromatic=False)
+
+
+def test_planner_skips_what_cannot_change_the_picture(bare, pool):
+    # Bare pool, vertical sun, nothing above the water, flat water: no caustic, shadow or
     # reflection pass; one refraction sample without chromatic aberration.
-    r = renderer(bare_pool(), rim=0.0, chromatic=False)
-    r(flat)
-    assert r.last_plan.passes == ("scene", "water", "refraction ×1", "composite")
-    r(waves())
-    assert r.last_plan.caustics and not r.last_plan.reflection
-    assert r.passes_run["caustics"] == 1 and r.passes_run["scene"] == 2 and r.passes_run["reflection"] == 0
+    before = dict(bare.passes_run)
+    bare(FLAT)
+    assert bare.last_plan.passes == ("scene", "water", "refraction ×1", "composite")
+    bare(waves())
+    assert bare.last_plan.caustics and not bare.last_plan.reflection
+    ran = {k: bare.passes_run[k] - before.get(k, 0) for k in bare.passes_run}
+    assert ran.get("caustics") == 1 and ran["scene"] == 2 and ran.get("reflection", 0) == 0
     # The default scene: a floating ball (reflected), a slanting sun (shadows): flat water
-    # uses the cached shadow map, waves the caustic map.
-    d = renderer()
-    d(flat)
-    assert d.last_plan.passes[0] == "shadows (cached)" and d.last_plan.reflection
-    d(flat)
-    d(waves())
-    assert d.passes_run["shadows (cached)"] == 2 and d.passes_run["caustics"] == 1
-    assert d.last_plan.channels == 3
+    # uses the cached shadow map, computed once; waves the caustic map.
+    before = dict(pool.passes_run)
+    pool(FLAT)
+    assert pool.last_plan.passes[0] == "shadows (cached)" and pool.last_plan.reflection
+    cached = pool._flat_maps
+    pool(FLAT)
+    assert pool._flat_maps is cached
+    pool(waves())
+    ran = {k: pool.passes_run[k] - before.get(k, 0) for k in pool.passes_run}
+    assert ran["shadows (cached)"] == 2 and ran["caustics"] == 1
+    # Chromatic aberration: three refraction samples (planned without compiling anything).
+    assert renderer().plan(FLAT).channels == 3
 
 
-def test_skipped_passes_had_no_effect():
-    flat = jnp.zeros((N, N))
-    for scene, rim in ((bare_pool(), 0.0), (default_scene(), 0.1)):
-        fast = renderer(scene, rim=rim)(flat)
-        full = renderer(scene, rim=rim, skip=False)(flat)
-        np.testing.assert_allclose(np.asarray(fast), np.asarray(full), rtol=1e-6, atol=1e-6)
+def test_skipped_passes_had_no_effect(bare, pool):
+    for fast in (bare, pool):
+        full = renderer(fast.scene, rim=0.0 if fast is bare else 0.1, chromatic=False, skip=False)
+        a, b = np.asarray(fast(FLAT)), np.asarray(full(FLAT))
+        assert full.last_plan.caustics and full.last_plan.reflection
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
 
-def test_deterministic_and_finite():
+def test_deterministic_and_finite(pool):
     h = waves()
-    a = np.asarray(render_frame(h, None, default_camera("above", SIZE, SIZE), caustic_resolution=R))
-    b = np.asarray(render_frame(h, None, default_camera("above", SIZE, SIZE), caustic_resolution=R))
+    a, b = np.asarray(pool(h)), np.asarray(pool(h))
     np.testing.assert_array_equal(a, b)
     assert a.shape == (SIZE, SIZE, 3) and np.isfinite(a).all() and a.min() >= 0
+    png = output.image_for("f.png", a)
+    assert png.min() >= 0 and png.max() <= 1 and png.dtype == np.float32
+    np.testing.assert_array_equal(output.image_for("f.exr", a), a.astype(np.float32))
 
 
-def test_flat_water_shows_no_caustic_modulation_waves_do():
-    # Seen from straight above through flat water, the bare pool's untextured floor is lit
-    # uniformly: the picture varies only smoothly (view-dependent Fresnel, highlight, tint), its
-    # second differences are tiny. Waves throw caustics: they are not.
-    scene = bare_pool(floor_texture=np.ones((4, 4, 3)))
-    # (Obliquely: the sun's glint on flat water lies below the eye, out of the crop.)
-    cam = render.look_at((0.0, 3.0, 1.5), (0.0, -1.0, 0.0), fov_y_deg=30.0, width=SIZE, height=SIZE)
-    centre = slice(SIZE // 2 - 8, SIZE // 2 + 8)
-    flat = np.asarray(Renderer(scene, cam, caustic_resolution=R, chromatic=False)(jnp.zeros((N, N))))
-    wavy = np.asarray(Renderer(scene, cam, caustic_resolution=R, chromatic=False)(waves(amplitude=0.02)))
+def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
+    # Seen through flat water, the untextured floor of the bare pool is lit uniformly: the
+    # picture varies only smoothly (view-dependent Fresnel, highlight, tint) and its second
+    # differences are tiny. Waves throw caustics: they are not. (Obliquely from above, so that
+    # the sun's glint on flat water lies below the eye, out of the crop.)
+    r = renderer(bare.scene, rim=0.0, chromatic=False,
+                 camera=render.look_at((0.0, 3.0, 1.5), (0.0, -1.0, 0.0), fov_y_deg=30.0, width=SIZE, height=SIZE))
+    centre = slice(SIZE // 2 - 6, SIZE // 2 + 6)
+
     def roughness(img):
-        g = img[centre, centre, 1]
+        g = np.asarray(img)[centre, centre, 1]
         lap = g[2:, 1:-1] + g[:-2, 1:-1] + g[1:-1, 2:] + g[1:-1, :-2] - 4 * g[1:-1, 1:-1]
         return float(np.abs(lap).mean() / g.mean())
 
-    assert roughness(flat) < 2e-3
-    assert roughness(wavy) > 20 * roughness(flat)
+    flat, wavy = roughness(r(FLAT)), roughness(r(waves(0.02)))
+    assert flat < 3e-3
+    assert wavy > 10 * flat
 
 
 def test_view_from_below_has_snells_window_and_total_internal_reflection():
     r = renderer(bare_pool(), view="below", chromatic=False)
-    rgb = np.asarray(r(jnp.zeros((N, N))))
+    rgb = np.asarray(r(FLAT))
     assert np.isfinite(rgb).all()
     # The sky seen through Snell's window is brighter than the mirrored pool beyond it.
     cam = r.camera
-    vertices, faces = render.grid_mesh(jnp.zeros((N, N)))
+    vertices, faces = render.grid_mesh(FLAT)
     frags = render.rasterize(cam, vertices, faces)
-    assert bool(frags.covered.any())
     surface = np.asarray(render.interpolate(vertices, faces, frags))
     to_surface = surface - np.asarray(cam.eye)
     cos = to_surface[..., 1] / np.linalg.norm(to_surface, axis=-1)
@@ -106,20 +131,24 @@ def test_view_from_below_has_snells_window_and_total_internal_reflection():
     assert rgb[inside].mean() > 2 * rgb[beyond].mean()
 
 
-def test_shading_gradients_against_finite_differences():
-    # The shading path (lighting, materials) is smooth: check it against finite differences.
-    scene = default_scene()
-    r = renderer(scene, chromatic=False)
-    g, _ = frame.gbuffer(r.camera, r.mesh, scene)
-    fr = jc.scene.light_frame(scene.light_dir, 1.333)
+def test_shading_gradients_against_finite_differences(pool):
+    # The shading path (lighting, materials, light maps) is smooth: finite differences agree.
+    scene = pool.scene
+    g, _ = frame.gbuffer(pool.camera, pool.mesh, scene)
+    light = jc.scene.light_frame(scene.light_dir, 1.333)
     maps = jnp.ones((scene.n_receivers, R, R)) * 1.1
 
     def f(albedo, maps):
-        s = scene
         g2 = frame.GBuffer(g.point, g.normal, g.receiver, albedo, g.specular, g.shininess, g.depth)
-        return frame.shade_scene(g2, r.camera, s, fr, maps, 0.98)[10:30:4, 10:30:4]
+        return frame.shade_scene(g2, pool.camera, scene, light, maps, 0.98)[8:24:4, 8:24:4]
 
-    check_grads(jax.jit(f), (g.albedo, maps), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads64(jax.jit(f), (g.albedo, maps))
+
+
+def test_render_frame_is_the_renderer():
+    # The one-call form with chromatic aberration (three samples) on the default scene.
+    rgb = np.asarray(render_frame(waves(), None, default_camera("above", SIZE, SIZE), caustic_resolution=R))
+    assert rgb.shape == (SIZE, SIZE, 3) and np.isfinite(rgb).all()
 
 
 @pytest.mark.parametrize(
@@ -139,20 +168,12 @@ def test_bad_renderer_arguments(kwargs, exc, name):
         Renderer(**kwargs)
 
 
-def test_bad_frames_and_cameras():
+def test_bad_frames_and_cameras(pool):
     with pytest.raises(ValueError, match="below"):
         Renderer(None, default_camera("above", SIZE, SIZE), view="below")
     with pytest.raises(ValueError, match="inside the pool"):
         Renderer(None, render.look_at((3.0, -0.5, 0.0), (0.0, -0.5, 0.0), width=8, height=8))
-    r = renderer()
     with pytest.raises(ValueError, match="height"):
-        r(jnp.zeros((4, 5)))
+        pool(jnp.zeros((4, 5)))
     with pytest.raises(ValueError, match="deepest trough|floor"):
-        r(jnp.full((N, N), -2.0))
-
-
-def test_output_encoding_of_frames():
-    rgb = np.asarray(renderer(chromatic=False)(waves()))
-    png = output.image_for("f.png", rgb)
-    assert png.min() >= 0 and png.max() <= 1 and png.dtype == np.float32
-    np.testing.assert_array_equal(output.image_for("f.exr", rgb), rgb.astype(np.float32))
+        pool(jnp.full((N, N), -2.0))

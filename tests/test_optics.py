@@ -9,7 +9,7 @@ import pytest
 
 import jaxcaustics as jc
 from jaxcaustics import optics, reference, surface
-from jaxcaustics.scene import intersect
+from jaxcaustics.scene.intersect import horizontal_plane
 
 
 def bump(n, amplitude=0.05, width=0.25):
@@ -55,7 +55,7 @@ def test_transmit_flat_water_weighs_exactly_one_and_backfacing_zero():
 def test_horizontal_plane_hits_ahead_only():
     o = (jnp.zeros(3), jnp.array([0.0, 0.0, -2.0]), jnp.zeros(3))
     d = (jnp.zeros(3), jnp.array([-1.0, 1.0, -1.0]), jnp.zeros(3))
-    s, hit = intersect.horizontal_plane(o, d, -1.0)
+    s, hit = horizontal_plane(o, d, -1.0)
     np.testing.assert_array_equal(hit, [True, False, False])
     np.testing.assert_allclose(s[0], 1.0)
 

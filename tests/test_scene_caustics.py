@@ -42,7 +42,7 @@ def test_flat_floor_vertical_sun_is_floor_caustics(n, r):
     h = random_surface(n, 0, 0.01)
     maps = caustic_map(h, Scene(light_dir=(0, -1, 0)), resolution=r)
     floor = jc.floor_caustics(h, resolution=r)
-    assert caustic_error(floor, 1.0 + 0 * floor) > 0.05  # a real caustic
+    assert float(jnp.linalg.norm(floor - 1) / jnp.linalg.norm(floor)) > 0.05  # a real caustic
     assert float(caustic_error(maps[0], floor)) <= 1e-9
     assert float(jnp.max(jnp.abs(maps[1:]))) == 0.0  # no wall is seen by a vertical sun
 

@@ -426,7 +426,8 @@ def test_cli_port_in_use_prints_one_line():
     port = sock.getsockname()[1]
     try:
         p = subprocess.run([sys.executable, "-m", "render.viewer.cli", "view", "--no-browser",
-                            "--size", "16", "--frame-size", "32", "--port", str(port)],
+                            "--size", "16", "--frame-size", "32", "--port", str(port),
+                          "--renderer", "topdown"],
                            capture_output=True, text=True, timeout=120)
     finally:
         sock.close()
@@ -442,7 +443,8 @@ def test_cli_serves_until_sigterm_and_releases_the_port():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     p = subprocess.Popen([sys.executable, "-m", "render.viewer.cli", "view", "--no-browser",
-                          "--size", "16", "--frame-size", "32", "--port", str(port)],
+                          "--size", "16", "--frame-size", "32", "--port", str(port),
+                          "--renderer", "topdown"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = p.stdout.readline()
