@@ -97,9 +97,10 @@ def main(args) -> int:
     reflect = jax.jit(lambda c, m, maps: frame.shade_scene(frame.gbuffer(c, m, scene, budgets[1])[0], c, scene,
                                                            r._frame, maps, r._t_flat))
     row("reflection (mirrored camera)", *_timed(lambda: reflect(mirrored, r.above, maps), repeats))
-    water = jax.jit(lambda h, rgb, g: frame._water(cam, h, iors, rgb, g, None, plan, jnp.stack(r._frame.l),
-                                                   budgets[2])[0])
-    row("water surface, refraction ×3, Fresnel", *_timed(lambda: water(h, rgb, g), repeats))
+    faces = r._water_faces(n)
+    water = jax.jit(lambda h, f, rgb, g: frame._water(cam, h, f, iors, rgb, g, None, plan, jnp.stack(r._frame.l),
+                                                      budgets[2])[0])
+    row("water surface, refraction ×3, Fresnel", *_timed(lambda: water(h, faces, rgb, g), repeats))
 
     # -- whole frames ------------------------------------------------------------------------
     flat = jnp.zeros_like(h)

@@ -44,7 +44,7 @@ from jaxcaustics.scene.light import to_pixels
 from . import shade
 from .camera import Camera, clip_to_pixels, linear_depth, look_at, mirror, pixel_ray, project
 from .geometry import RIM, SceneMesh, scene_mesh, surface_attributes
-from .mesh import grid_mesh
+from .mesh import grid_faces, grid_mesh, grid_vertices
 from .planner import REFRACTIONS, VIEWS, Plan, plan_frame
 from .raster import interpolate, rasterize
 
@@ -195,10 +195,11 @@ def _refract_sample(camera, image, g_depth, surface, direction, distance, refrac
     return q[..., 0], q[..., 1], s
 
 
-def _water(camera, height, iors, scene_rgb, g, reflection, plan: Plan, sun_dir, budget):
+def _water(camera, height, faces, iors, scene_rgb, g, reflection, plan: Plan, sun_dir, budget):
     """The water surface's colour `(H, W, 3)`, where it is the nearest thing seen, and the
-    rasteriser's overflow count."""
-    vertices, faces = grid_mesh(height)
+    rasteriser's overflow count. `faces`: the water mesh's `(2(N−1)², 3)` triangles (an
+    argument, not a constant: large constants slow XLA's compilation down)."""
+    vertices = grid_vertices(height)
     normals = jc.normals(height).reshape(-1, 3)
     frags = rasterize(camera, vertices, faces, max_rows=budget[0], max_fragments=budget[1])
     surface = interpolate(vertices, faces, frags)
@@ -247,7 +248,7 @@ def _water(camera, height, iors, scene_rgb, g, reflection, plan: Plan, sun_dir, 
     return rgb, visible, frags.overflow
 
 
-def _frame(height, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: Plan, budgets):
+def _frame(height, faces, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: Plan, budgets):
     """The planned passes; `budgets` (static): rasteriser budgets of the scene, mirrored and
     water passes. **Returns:** `(rgb, overflow)`, overflow > 0 when a budget was too small."""
     g, overflow = gbuffer(camera, mesh, scene, budgets[0])
@@ -275,7 +276,7 @@ def _frame(height, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: 
         keep = gm.covered & ((gm.point[..., 1] > 0) if plan.view == "above" else (gm.point[..., 1] < 0))
         rgb = shade_scene(gm, mirrored, scene, frame, maps, t_flat)
         reflection = materialized(lambda a, b: (a, b), valid, rgb, keep)
-    water_rgb, visible, over = _water(camera, height, iors, scene_rgb, g, reflection, plan, sun_dir, budgets[2])
+    water_rgb, visible, over = _water(camera, height, faces, iors, scene_rgb, g, reflection, plan, sun_dir, budgets[2])
     return jnp.where(visible[..., None], water_rgb, scene_rgb), overflow + over
 
 
@@ -331,6 +332,7 @@ class Renderer:
             raise TypeError("chromatic and skip must be bools")
         self._camera = default_camera(view) if camera is None else camera
         self._budgets = None
+        self._faces: dict = {}
         eye_y = float(self.camera.eye[1])
         if (view == "above") != (eye_y > 0):
             raise ValueError(f"view={view!r} needs the camera {'above' if view == 'above' else 'below'} "
@@ -359,6 +361,12 @@ class Renderer:
 
     def _ior_arg(self):
         return jnp.asarray(self.iors if self.chromatic else self.iors[0])
+
+    def _water_faces(self, n: int) -> jnp.ndarray:
+        """The `(n, n)` water mesh's triangles, built once per grid size."""
+        if n not in self._faces:
+            self._faces[n] = jnp.asarray(grid_faces(n))
+        return self._faces[n]
 
     def _work(self, height):
         """Budgets `(scene, mirrored, water)` for the current camera and water."""
@@ -425,7 +433,9 @@ class Renderer:
             timings["caustics"] = 1e3 * (time.perf_counter() - t0)
         t1 = time.perf_counter()
         iors = tuple(jnp.asarray(i, height.dtype) for i in self.iors)
-        args = (height, self.scene, self.camera, self.mesh, self.above, maps, iors, self._t_flat, self._frame)
+        faces = self._water_faces(height.shape[0])
+        args = (height, faces, self.scene, self.camera, self.mesh, self.above, maps, iors, self._t_flat,
+                self._frame)
         if self._budgets is None:
             self._budgets = self._work(height)
         rgb, overflow = _frame_jit(*args, plan=plan, budgets=self._budgets)

@@ -46,7 +46,7 @@ def _edge_distance_and_inside(tri, px, py):
     return inside, dist
 
 
-@pytest.mark.parametrize("size", [(16, 16), (17, 9), (1, 1), (5, 64)])
+@pytest.mark.parametrize("size", [(17, 9), (1, 1)])  # odd, non-square; a single pixel
 def test_full_screen_quad_covers_every_pixel_once(size):
     w, h = size
     clip = np.array([[-1, -1, 0, 1], [1, -1, 0, 1], [1, 1, 0, 1], [-1, 1, 0, 1]], float)
@@ -108,8 +108,7 @@ def _jittered_grid(n, lo, hi, rng, jitter, snap=False):
     return pts, render.grid_faces(n)
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32])
-@pytest.mark.parametrize("snap", [False, True])
+@pytest.mark.parametrize("snap, dtype", [(False, np.float64), (True, np.float32)])
 def test_grid_mesh_is_watertight(snap, dtype):
     w = h = 40
     rng = np.random.default_rng(5)

@@ -47,7 +47,9 @@ async def _page(port: int, until: float, warm: float, seed: int) -> dict:
 
 
 def test_four_pages_get_fresh_frames_and_memory_stays_flat():
-    viewer = Viewer(TopDownRenderer(128), Pool(48), port=0)
+    renderer = TopDownRenderer(128)
+    renderer.warm_up(48)  # compiled before the clock starts (another test process may be compiling)
+    viewer = Viewer(renderer, Pool(48), port=0)
     with ServerThread(viewer) as server:
         async def go():
             start = time.time()
