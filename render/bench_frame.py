@@ -89,7 +89,7 @@ def main(args) -> int:
     maps = r.light_maps(h, plan)
     gbuffer = jax.jit(lambda c, m: frame.gbuffer(c, m, scene, budgets[0])[0])
     row("scene G-buffer (rasterise + attributes)", *_timed(lambda: gbuffer(cam, r.mesh), repeats))
-    g = gbuffer(cam, r.mesh, scene)
+    g = gbuffer(cam, r.mesh)
     shade_scene = jax.jit(lambda g, maps: frame.shade_scene(g, cam, scene, r._frame, maps, r._t_flat))
     row("scene shading (Phong, caustics, shadows)", *_timed(lambda: shade_scene(g, maps), repeats))
     rgb = shade_scene(g, maps)

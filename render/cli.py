@@ -126,8 +126,9 @@ def add_parser(sub) -> None:
     r.add_argument("--every", type=integer(1), default=2, help="water steps between frames, default 2")
     r.add_argument("--fps", type=real(0.0, 120.0, lo_open=True), default=24.0, help="GIF frame rate, default 24")
     r.add_argument("--exposure", type=real(0.0, lo_open=True), default=1.0, help="exposure for 8-bit images")
-    r.add_argument("--refraction", choices=("constant", "march"), default="constant",
-                   help="refraction: the paper's constant distance (fast) or a depth-buffer march")
+    r.add_argument("--refraction", choices=("constant", "march"), default="march",
+                   help="refraction: a march of the depth buffer (default: right where objects "
+                        "cross the surface) or the paper's constant distance (2-3× faster)")
     r.add_argument("--no-chromatic", action="store_true", help="one index of refraction (no dispersion)")
     r.add_argument("--out", default="pool.png",
                    help="image (.png/.exr); several frames: a pattern such as frames/%%04d.png")

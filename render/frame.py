@@ -64,7 +64,7 @@ MARCH_STEPS = 16
 def default_camera(view: str = "above", width: int = 512, height: int = 512) -> Camera:
     """The paper's Fig. 1 view from above the pool (or Fig. 10's from below the surface)."""
     if view == "above":
-        return look_at((0.0, 2.5, 2.1), (0.0, -0.7, -0.05), fov_y_deg=45.0, width=width, height=height)
+        return look_at((0.0, 2.3, 2.0), (0.0, -0.55, -0.3), fov_y_deg=45.0, width=width, height=height)
     return look_at((0.0, -0.6, 0.9), (0.0, -0.15, -0.6), fov_y_deg=75.0, width=width, height=height)
 
 

@@ -11,14 +11,16 @@ import numpy as np
 
 LINEAR_SUFFIXES = (".exr", ".hdr")
 
+WHITE = 4.0
+"""The linear radiance that the tone map takes to display white (and everything above)."""
+
 
 def tone_map(rgb, exposure: float = 1.0) -> np.ndarray:
     """Exposure, then Reinhard's extended operator per channel, `x (1 + x/w²) / (1 + x)`:
-    dark values pass almost unchanged, highlights roll off, and radiance `w = 4` (and above)
+    dark values pass almost unchanged, highlights roll off, and radiance `w = WHITE` (and above)
     maps to 1. `(…, 3)` → `[0, 1]`."""
     x = np.maximum(np.asarray(rgb, np.float64) * exposure, 0.0)
-    white = 4.0  # the radiance that maps to 1 (Reinhard's extended operator)
-    return np.minimum(x * (1.0 + x / white**2) / (1.0 + x), 1.0)
+    return np.minimum(x * (1.0 + x / WHITE**2) / (1.0 + x), 1.0)
 
 
 def srgb_encode(linear) -> np.ndarray:

@@ -44,7 +44,20 @@ def check_grads64(f, args, *, order: int = 1, modes=("fwd", "rev")):
 
 
 # --------------------------------------------------------------------------------------------
-# Lattices
+# Surfaces and lattices
+
+
+def random_surface(n, seed, amplitude=0.01, modes=4):
+    """A smooth random surface: a few plane waves with random directions and phases."""
+    rng = np.random.default_rng(seed)
+    x, z = jc.mesh(n, jnp.float64)
+    h = jnp.zeros((n, n))
+    for _ in range(modes):
+        k = rng.uniform(2, 6, size=2) * rng.choice([-1, 1], size=2)
+        h = h + amplitude * jnp.cos(k[0] * x + k[1] * z + rng.uniform(0, 2 * np.pi))
+    return h
+
+
 
 
 def jittered_lattice(m, r, seed, spread=0.3, margin=0.0):

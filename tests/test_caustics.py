@@ -11,23 +11,12 @@ from hypothesis import given, settings, strategies as st
 
 import jaxcaustics as jc
 from jaxcaustics import caustics
-from helpers import check_grads64
+from helpers import check_grads64, random_surface
 
 
 def gaussian_heights(n, amplitude, width=0.25, center=(0.0, 0.0), dtype=jnp.float64):
     x, z = jc.mesh(n, dtype)
     return amplitude * jnp.exp(-((x - center[0]) ** 2 + (z - center[1]) ** 2) / (2 * width**2))
-
-
-def random_surface(n, seed, amplitude=0.01, modes=4):
-    """A smooth random surface: a few plane waves with random directions and phases."""
-    rng = np.random.default_rng(seed)
-    x, z = jc.mesh(n, jnp.float64)
-    h = jnp.zeros((n, n))
-    for _ in range(modes):
-        k = rng.uniform(2, 6, size=2) * rng.choice([-1, 1], size=2)
-        h = h + amplitude * jnp.cos(k[0] * x + k[1] * z + rng.uniform(0, 2 * np.pi))
-    return h
 
 
 def caustic_error(a, b):

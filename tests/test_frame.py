@@ -97,10 +97,8 @@ def test_deterministic_and_finite(pool):
 def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
     # Seen through flat water, the untextured floor of the bare pool is lit uniformly: the
     # picture varies only smoothly (view-dependent Fresnel, highlight, tint) and its second
-    # differences are tiny. Waves throw caustics: they are not. (Obliquely from above, so that
-    # the sun's glint on flat water lies below the eye, out of the crop.)
-    r = renderer(bare.scene, rim=0.0, chromatic=False,
-                 camera=render.look_at((0.0, 3.0, 1.5), (0.0, -1.0, 0.0), fov_y_deg=30.0, width=SIZE, height=SIZE))
+    # differences are tiny. Waves throw caustics: they are not. (The sun's glint on flat water
+    # lies below the eye, outside the pool, for the default camera.)
     centre = slice(SIZE // 2 - 6, SIZE // 2 + 6)
 
     def roughness(img):
@@ -108,25 +106,27 @@ def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
         lap = g[2:, 1:-1] + g[:-2, 1:-1] + g[1:-1, 2:] + g[1:-1, :-2] - 4 * g[1:-1, 1:-1]
         return float(np.abs(lap).mean() / g.mean())
 
-    flat, wavy = roughness(r(FLAT)), roughness(r(waves(0.02)))
+    flat, wavy = roughness(bare(FLAT)), roughness(bare(waves(0.02)))
     assert flat < 3e-3
     assert wavy > 10 * flat
 
 
-def test_view_from_below_has_snells_window_and_total_internal_reflection():
-    r = renderer(bare_pool(), view="below", chromatic=False)
+def test_view_from_below_has_snells_window_and_total_internal_reflection(bare):
+    r = renderer(bare.scene, view="below", chromatic=False)
     rgb = np.asarray(r(FLAT))
     assert np.isfinite(rgb).all()
-    # The sky seen through Snell's window is brighter than the mirrored pool beyond it.
+    # The sky seen through Snell's window is brighter than the mirrored pool beyond it. Where
+    # each pixel's ray meets the (flat) surface, its angle to the vertical:
     cam = r.camera
-    vertices, faces = render.grid_mesh(FLAT)
-    frags = render.rasterize(cam, vertices, faces)
-    surface = np.asarray(render.interpolate(vertices, faces, frags))
-    to_surface = surface - np.asarray(cam.eye)
+    jj, ii = np.meshgrid(np.arange(SIZE) + 0.5, np.arange(SIZE) + 0.5)
+    point, hit = render.unproject_to_plane(cam, jj, ii, 0.0)
+    point, hit = np.asarray(point), np.asarray(hit)
+    on_water = hit & (np.abs(point[..., 0]) < 0.95) & (np.abs(point[..., 2]) < 0.95)
+    to_surface = np.where(on_water[..., None], point - np.asarray(cam.eye), 1.0)
     cos = to_surface[..., 1] / np.linalg.norm(to_surface, axis=-1)
     critical = np.cos(np.arcsin(1 / 1.333))
-    inside = np.asarray(frags.covered) & (cos > critical + 0.05)
-    beyond = np.asarray(frags.covered) & (cos < critical - 0.05)
+    inside = on_water & (cos > critical + 0.05)
+    beyond = on_water & (cos < critical - 0.05)
     assert inside.sum() > 5 and beyond.sum() > 5
     assert rgb[inside].mean() > 2 * rgb[beyond].mean()
 

@@ -12,17 +12,7 @@ import jaxcaustics as jc
 from jaxcaustics.metrics import caustic_error
 from jaxcaustics.optics import flat_transmittance
 from jaxcaustics.scene import Scene, caustic_flux, caustic_map, default_scene, environment_map, light_frame
-
-
-def random_surface(n, seed, amplitude=0.01, modes=4):
-    """A smooth random surface: a few plane waves with random directions and phases."""
-    rng = np.random.default_rng(seed)
-    x, z = jc.mesh(n, jnp.float64)
-    h = jnp.zeros((n, n))
-    for _ in range(modes):
-        k = rng.uniform(2, 6, size=2) * rng.choice([-1, 1], size=2)
-        h = h + amplitude * jnp.cos(k[0] * x + k[1] * z + rng.uniform(0, 2 * np.pi))
-    return h
+from helpers import random_surface
 
 
 def sun_with_shift(texels, resolution, depth=1.0, ior=1.333):

@@ -135,12 +135,15 @@ def test_sun_and_chromatic_settings():
 
 
 def test_tone_map_table_matches_the_srgb_curve():
+    from render.output import WHITE
     from render.viewer.frames import to_srgb, to_uint8
 
-    rgb = np.random.default_rng(0).uniform(-0.5, 2.0, (64, 64, 3)).astype(np.float32)
+    rgb = np.random.default_rng(0).uniform(-0.5, 2 * WHITE, (64, 64, 3)).astype(np.float32)
     exact = np.round(to_srgb(rgb) * 255).astype(int)
     assert np.abs(to_uint8(rgb).astype(int) - exact).max() <= 1
-    assert to_uint8(np.array([[[0.0, 1.0, 0.5]]], np.float32)).tolist() == [[[0, 255, 188]]]
+    # Black stays black, the tone map's white and above are display white, mid-grey is in between.
+    assert to_uint8(np.array([[[0.0, WHITE, 3 * WHITE]]], np.float32)).tolist() == [[[0, 255, 255]]]
+    assert 100 < int(to_uint8(np.array([[[0.18, 0.18, 0.18]]], np.float32))[0, 0, 0]) < 140
 
 
 # -- messages -----------------------------------------------------------------------------

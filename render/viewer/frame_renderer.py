@@ -20,7 +20,7 @@ from ..camera import clip_to_pixels, look_at, project, unproject_to_plane
 from ..frame import Renderer
 from .renderer import check_sun
 
-TARGET = (0.0, -0.6, 0.0)
+TARGET = (0.0, -0.55, -0.25)
 """The point the camera above the water orbits and looks at."""
 
 
@@ -36,7 +36,7 @@ class FrameRenderer:
         self.size = (int(size), int(size))
         self.scene = preset(scene)
         self.caustic_resolution = caustic_resolution
-        self.yaw, self.pitch, self.distance = 0.0, 0.75, 3.4
+        self.yaw, self.pitch, self.distance = 0.0, 0.95, 3.0
         self.below = False
         self.chromatic = True
         self.last_warning: str | None = None

@@ -11,20 +11,22 @@ from PIL import Image
 
 import jaxcaustics as jc
 
+from ..output import WHITE, display_image
+
 
 def to_srgb(rgb: np.ndarray) -> np.ndarray:
-    """Linear RGB → display sRGB in `[0, 1]` (clipped; the sRGB transfer curve)."""
-    c = np.clip(np.asarray(rgb, np.float32), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    """Linear RGB → display sRGB in `[0, 1]`: the renderer's tone map and sRGB encoding
+    (`render.output.display_image`), so the page shows what `jaxcaustics render` writes."""
+    return display_image(rgb)
 
 
-_LEVELS = 16384  # linear input levels of the uint8 look-up table (≤ 1 output level of error)
-_LUT = np.round(to_srgb(np.arange(_LEVELS, dtype=np.float32) / (_LEVELS - 1)) * 255.0).astype(np.uint8)
+_LEVELS = 16384  # linear input levels of the uint8 look-up table over [0, WHITE]
+_LUT = np.round(to_srgb(np.arange(_LEVELS, dtype=np.float32) * (WHITE / (_LEVELS - 1))) * 255.0).astype(np.uint8)
 
 
 def to_uint8(rgb: np.ndarray) -> np.ndarray:
     """Linear RGB `(H, W, 3)` → sRGB uint8, what the page shows (a table look-up)."""
-    scaled = np.asarray(rgb, np.float32) * np.float32(_LEVELS - 1) + np.float32(0.5)
+    scaled = np.asarray(rgb, np.float32) * np.float32((_LEVELS - 1) / WHITE) + np.float32(0.5)
     index = np.clip(scaled, 0, _LEVELS - 1, out=scaled).astype(np.uint16)
     return _LUT[index]
 
