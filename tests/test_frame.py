@@ -97,8 +97,10 @@ def test_deterministic_and_finite(pool):
 def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
     # Seen through flat water, the untextured floor of the bare pool is lit uniformly: the
     # picture varies only smoothly (view-dependent Fresnel, highlight, tint) and its second
-    # differences are tiny. Waves throw caustics: they are not. (The sun's glint on flat water
-    # lies below the eye, outside the pool, for the default camera.)
+    # differences are tiny. Waves throw caustics: they are not. (Looking down obliquely at the
+    # floor's middle: the sun's glint on flat water lies below the eye, out of the crop.)
+    r = renderer(bare.scene, rim=0.0, chromatic=False,
+                 camera=render.look_at((0.0, 3.0, 1.5), (0.0, -1.0, 0.0), fov_y_deg=30.0, width=SIZE, height=SIZE))
     centre = slice(SIZE // 2 - 6, SIZE // 2 + 6)
 
     def roughness(img):
@@ -106,7 +108,7 @@ def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
         lap = g[2:, 1:-1] + g[:-2, 1:-1] + g[1:-1, 2:] + g[1:-1, :-2] - 4 * g[1:-1, 1:-1]
         return float(np.abs(lap).mean() / g.mean())
 
-    flat, wavy = roughness(bare(FLAT)), roughness(bare(waves(0.02)))
+    flat, wavy = roughness(r(FLAT)), roughness(r(waves(0.02)))
     assert flat < 3e-3
     assert wavy > 10 * flat
 

@@ -115,5 +115,5 @@ class FrameRenderer:
             self.last_warning = None
         except ValueError as e:  # waves steeper than the sun's elevation: show calm water's light
             self.last_warning = str(e)
-            rgb = self._renderer(height.shape[0])(jnp.clip(height, -0.2, 0.2) * 0, timings)
+            rgb = self._renderer(height.shape[0])(jnp.zeros_like(height), timings)
         return np.asarray(rgb, np.float32), timings
