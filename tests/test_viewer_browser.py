@@ -92,7 +92,10 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
             assert near.max() > 40 and (near > 8).mean() > 0.02, \
                 f"no change around the click (max |Δ| {near.max():.0f}, {(near > 8).mean():.1%} changed)"
             assert far.max() <= 8, f"frames changed far from the click (max |Δ| {far.max():.0f})"
-            changed = np.argwhere(diff > 8)
+            # The rings are centred on the drop: the mean of the changed pixels in the window
+            # around the click (the whole frame's would lean away from the pool's edge, which
+            # cuts the rings) lies at the click.
+            changed = np.argwhere(near > 8) + [py - r, px - r]
             centre = changed.mean(axis=0)
             assert np.hypot(centre[1] - px, centre[0] - py) < 0.05 * before.shape[1]
 
