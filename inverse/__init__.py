@@ -2,7 +2,13 @@
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
-from .drops import DropFit as DropFit, default_schedule as default_schedule, fit_drops as fit_drops
+from .drops import (
+    SUCCESS_ERROR as SUCCESS_ERROR,
+    DropFit as DropFit,
+    default_schedule as default_schedule,
+    fit_drops as fit_drops,
+)
+from .rings import detect_rings as detect_rings, ring_drops as ring_drops
 from .freeform import HeightfieldFit as HeightfieldFit, fit_heightfield as fit_heightfield
 from .losses import (
     caustic_error as caustic_error,

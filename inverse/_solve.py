@@ -38,8 +38,14 @@ def is_minimiser(solver) -> bool:
     return isinstance(solver, optx.AbstractMinimiser)
 
 
-def solve(solver, residual, y0, args, max_steps: int):
+def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol: float = 1e-3,
+          floor=0.0):
     """Minimise `sum(residual(y, args)²)` from `y0`.
+
+    With `stall = s > 0` the solve also ends, as converged, once the loss has fallen by less
+    than `stall_rtol` (relative) over the last `s` steps (the floor of a noisy or quantised
+    target, where float32 steps never meet the solver's own tolerances), and once the loss
+    is at most `floor` (an absolute tolerance on the loss; a traced scalar).
 
     **Returns:** `(y, status, steps, history)`: the solution; `status` an int32 (0 successful,
     1 max steps reached, 2 non-finite, 3 other failure); the number of steps; the loss
@@ -80,6 +86,11 @@ def solve(solver, residual, y0, args, max_steps: int):
         result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
         dyn, _ = eqx.partition(st, eqx.is_array)
         hist = hist.at[k + 1].set(value(new_y))
+        term = term | ((hist[k + 1] <= floor) & (result == ok))
+        if stall:
+            old = hist[jnp.maximum(k + 1 - stall, 0)]
+            stalled = (k + 1 >= stall) & (hist[k + 1] >= (1 - stall_rtol) * old)
+            term = term | (stalled & (result == ok))
         return new_y, k + 1, dyn, term, result, hist
 
     carry = (y0, jnp.array(0), dyn0, term0, result0, history)

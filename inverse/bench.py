@@ -6,6 +6,12 @@ matched-filter start. A fit succeeds when every true drop has a fitted one (opti
 within 0.02 world units with strength within 5 %. Wall times are per fit; the first fit of
 each drop count compiles and is reported apart (`compile_fits`), the median is over the rest.
 `--quick`: 4 targets with 1–2 drops on 48² water, a single stage. Results go to `<out>/inverse.json` (atomically) and a table on stdout.
+
+The pool distribution (`run_pools`) is the harder one: 2–8 drops (a third of them dents) falling
+over the first half of 100–300-update runs at 128² and 256², targets from the simulator and
+from the exact photon tracer, stored as 8-bit PNGs keep them; success is every drop within
+0.02 (centre), 3 updates (fall) and 10 % (strength); failures are drawn to
+`<out>/pool_fail_<k>.png`; first-run and warm times are reported apart.
 """
 
 from __future__ import annotations
@@ -90,6 +96,8 @@ def main(args) -> int:
               f"{summary['median_iterations']:>11.0f}"
               f"{' '.join(f'{s:.0f}' for s in summary['compile_fits_seconds']):>16}", flush=True)
 
+    _bench_pools(report, out, quick)
+
     r = 64 if quick else 128
     t0 = time.perf_counter()
     ff = inv.fit_heightfield(inv.logo_target(r), iterations=50 if quick else 200, time_stages=True)
@@ -103,3 +111,137 @@ def main(args) -> int:
     write_json(path, report)
     print(f"wrote {path}")
     return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Pools as people make them: many drops, some dents, different fall times, longer runs.
+
+POOL_SIZES = (128, 256)
+"""Water grids of the pool distribution (the map has the same resolution)."""
+
+POOL_SOURCES = ("simulator", "reference")
+"""Target makers: the fit's own forward model, and the exact photon tracer
+(`jaxcaustics.reference.floor_caustics`) on the same heights (no inverse crime)."""
+
+
+def pool_drops(rng: np.random.Generator, m: int, steps: int) -> np.ndarray:
+    """`(m, 5)` rows `(x, z, radius, strength, fall step)`: centres in ±0.7 at least 0.25
+    apart, radius 0.06–0.15, |strength| 0.015–0.04 with about a third dents, fall steps
+    uniform over the first half of the run."""
+    while True:
+        c = rng.uniform(-0.7, 0.7, (m, 2))
+        d = [np.linalg.norm(c[i] - c[j]) for i in range(m) for j in range(i)]
+        if not d or min(d) > 0.25:
+            break
+    r = rng.uniform(0.06, 0.15, m)
+    s = np.where(rng.uniform(size=m) < 1 / 3, -1.0, 1.0) * rng.uniform(0.015, 0.04, m)
+    t = rng.integers(0, max(1, steps // 2), m).astype(np.float64)
+    return np.column_stack([c, r, s, t])
+
+
+def pool_target(rows: np.ndarray, n: int, steps: int, source: str) -> np.ndarray:
+    """The floor caustic `(n, n)` of the pool `rows` as an 8-bit PNG keeps it (`[0, 2]` of
+    the relative irradiance, `jaxcaustics simulate --caustics`), from `source`."""
+    import jaxcaustics as jc
+    from jaxcaustics import reference
+
+    drops = jc.Drops(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4].astype(np.int32))
+    h = jc.simulate(jc.rest_state(n), jc.WaterParams(), steps, drops=drops).height
+    if source == "simulator":
+        img = np.asarray(jc.floor_caustics(h, resolution=n), np.float64)
+    elif source == "reference":
+        img = np.asarray(reference.floor_caustics(h, resolution=n, photons_per_pixel=16),
+                         np.float64)
+    else:
+        raise ValueError(f"source must be one of {POOL_SOURCES}, got {source!r}")
+    return np.round(np.clip(img / 2, 0, 1) * 255) / 255 * 2
+
+
+def pool_recovery(true: np.ndarray, fitted: np.ndarray) -> dict:
+    """Errors under the optimal drop matching: max centre error (world units), max fall-step
+    error (updates), max relative strength error, and whether the counts agree."""
+    from scipy.optimize import linear_sum_assignment
+
+    if fitted.shape[0] == 0:
+        return {"center": np.inf, "step": np.inf, "strength": np.inf, "count": False}
+    d = np.linalg.norm(true[:, None, :2] - fitted[None, :, :2], axis=-1)
+    i, j = linear_sum_assignment(d)
+    fall = fitted[j, 4] if fitted.shape[1] == 5 else np.zeros(len(j))
+    return {"center": float(d[i, j].max()) if len(i) == true.shape[0] else np.inf,
+            "step": float(np.max(np.abs(fall - true[i, 4]))),
+            "strength": float(np.max(np.abs(fitted[j, 3] - true[i, 3]) / np.abs(true[i, 3]))),
+            "count": fitted.shape[0] == true.shape[0]}
+
+
+def pool_success(rec: dict) -> bool:
+    """The issue's criterion: every drop within 0.02 (centre), 3 updates (fall), 10 % (strength)."""
+    return bool(rec["count"] and rec["center"] <= 0.02 and rec["step"] <= 3
+                and rec["strength"] <= 0.1)
+
+
+def pool_cases(count: int, quick: bool) -> list:
+    """`count` pool cases `(rows, n, steps, source)` from fixed seeds; `quick`: 64²-96² water,
+    2-3 drops, 40-80 updates (a smoke run)."""
+    cases = []
+    for k in range(count):
+        rng = np.random.default_rng(2000 + k)
+        if quick:
+            n, steps, m = (64, 96)[k % 2], int(rng.integers(40, 81)), int(rng.integers(2, 4))
+        else:
+            n, steps, m = POOL_SIZES[k % 2], int(rng.integers(100, 301)), int(rng.integers(2, 9))
+        source = POOL_SOURCES[(k // 2) % 2]
+        cases.append((pool_drops(rng, m, steps), n, steps, source))
+    return cases
+
+
+def run_pools(out: str, count: int, quick: bool, warm: int = 2) -> dict:
+    """Fit every pool case with the defaults (its drop count given); the first `warm` cases are
+    fitted twice in this process (their second run reuses the compiled programs: warm time;
+    first minus warm ≈ compile). Failure pictures go to `<out>/pool_fail_<k>.png`."""
+    import inverse as inv
+    from inverse.plot import write_summary
+
+    rows = []
+    for k, (true, n, steps, source) in enumerate(pool_cases(count, quick)):
+        target = pool_target(true, n, steps, source)
+        fit = inv.fit_drops(target, true.shape[0], steps=steps, seed=k)
+        rec = pool_recovery(true, fit.theta)
+        row = {"case": k, "size": n, "steps": steps, "drops": int(true.shape[0]),
+               "dents": int(np.sum(true[:, 3] < 0)), "source": source,
+               "success": pool_success(rec), "result": fit.result,
+               "caustic_error": fit.caustic_error, "first_seconds": fit.wall_time,
+               "stage_seconds": list(fit.stage_seconds), **{f"{a}_error": b for a, b in rec.items()
+                                                           if a != "count"},
+               "count_ok": rec["count"]}
+        if k < warm:
+            again = inv.fit_drops(target, true.shape[0], steps=steps, seed=k)
+            row["warm_seconds"] = again.wall_time
+        if not row["success"]:
+            write_summary(os.path.join(out, f"pool_fail_{k}.png"), fit.image, fit.target,
+                          fit.history, fit.stage_ends)
+        rows.append(row)
+        print(f"  pool {k}: {n}² {steps} steps {true.shape[0]} drops ({row['dents']} dents) "
+              f"{source:<9} {'ok  ' if row['success'] else 'FAIL'} centre {rec['center']:.3f} "
+              f"step {rec['step']:.1f} strength {rec['strength']:.2f} error "
+              f"{fit.caustic_error:.3f} {fit.wall_time:.0f} s", flush=True)
+    warm_s = [r["warm_seconds"] for r in rows if "warm_seconds" in r]
+    return {"cases": count, "success_rate": float(np.mean([r["success"] for r in rows])),
+            "median_first_seconds": float(np.median([r["first_seconds"] for r in rows])),
+            "median_warm_seconds": float(np.median(warm_s)) if warm_s else None,
+            "median_compile_seconds": float(np.median([r["first_seconds"] - r["warm_seconds"]
+                                                       for r in rows if "warm_seconds" in r]))
+            if warm_s else None,
+            "fits": rows}
+
+
+def _bench_pools(report: dict, out: str, quick: bool) -> None:
+    """The pool distribution beside the easy one: success rate, first-run and warm times."""
+    count = 4 if quick else 12
+    print(f"pools: {count} cases, {'64²/96², 40-80 steps, 2-3' if quick else '128²/256², 100-300 steps, 2-8'}"
+          " drops (a third dents), fall steps over the first half, simulator and reference targets")
+    pools = run_pools(out, count, quick)
+    report["pools"] = pools
+    warm = pools["median_warm_seconds"]
+    print(f"pools: success {100 * pools['success_rate']:.0f}%, median first run "
+          f"{pools['median_first_seconds']:.1f} s (compiling included), median warm "
+          f"{'-' if warm is None else f'{warm:.1f}'} s", flush=True)

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from jaxcaustics.files import check_output_dir, write_json
-from jaxcaustics.options import check_distinct, integer, option
+from jaxcaustics.options import check_distinct, integer, option, real
 
 MAX_SIZE = 46340  # N² cells stay below 2**31 (int32 indices)
 
@@ -21,21 +21,74 @@ def _check_json_path(path) -> Path:
     return check_output_dir(path)
 
 
+def drop_count(text: str):
+    """An `argparse` type for `--drops`: an integer >= 1, or `auto`."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    return integer(1)(text)
+
+
+drop_count.__name__ = "drop count"
+
+
+def add_drop_arguments(f) -> None:
+    """The drop-fit options of `jaxcaustics fit`."""
+    f.add_argument("--drops", type=drop_count, default=1,
+                   help="number of droplets to fit, or 'auto' (add drops while each lowers the "
+                        "coarse loss to at most 0.6 of the loss before it)")
+    f.add_argument("--no-fit-time", dest="fit_time", action="store_false",
+                   help="pin every drop to step 0 (by default each drop's fall step is fitted)")
+    f.add_argument("--fit-time", dest="fit_time", action="store_true",
+                   help="fit each drop's fall step (the default)")
+    f.add_argument("--success-error", type=real(0.0, lo_open=True), default=None,
+                   help="caustic error below which a converged fit counts as successful "
+                        "(default 0.1)")
+    f.set_defaults(fit_time=True)
+
+
+def run_drop_fit(args, target, resolution, size, say):
+    """Fit drops to the loaded `target` as the parsed arguments say; **returns** the fit
+    and the JSON summary to write."""
+    from inverse import SUCCESS_ERROR, fit_drops
+
+    say(f"fit {args.target}: {args.drops} drops, {args.steps} steps, {size}² water, "
+        f"{resolution}² map, {args.solver}, {args.starts} starts, fall times "
+        f"{'fitted' if args.fit_time else 'pinned to step 0'}")
+    threshold = SUCCESS_ERROR if args.success_error is None else args.success_error
+    fit = fit_drops(target, args.drops, steps=args.steps, size=size, solver=args.solver,
+                    starts=args.starts, seed=args.seed, fit_time=args.fit_time,
+                    success_error=threshold, progress=not args.quiet, verbose=not args.quiet)
+    data = fit.to_json()
+    data.update({"target": str(args.target), "size": size, "resolution": resolution,
+                 "steps": args.steps, "drops_requested": args.drops})
+    if args.drops == "auto":
+        say(f"--drops auto chose {fit.theta.shape[0]} drops (coarse loss by count: "
+            + ", ".join(f"{v:.3g}" for v in fit.count_losses) + ")")
+    err = fit.caustic_error
+    verdict = {"successful": "successful",
+               "not_matched": f"NOT matched: converged, but caustic error >= {threshold:g}"}
+    message = (f"{fit.theta.shape[0]} drops, loss {fit.loss:.3e}, caustic error "
+               f"{100 * err:.1f} %, SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, "
+               f"{verdict.get(fit.result, fit.result)}, {fit.iterations} iterations, "
+               f"{fit.wall_time:.1f} s")
+    return fit, data, message
+
+
 def add_parser(sub) -> None:
     """Register `jaxcaustics fit` on the subparsers `sub`."""
     f = sub.add_parser("fit", help="fit droplets or a heightfield to a target caustic image")
     f.add_argument("target", help="target image (PNG, EXR, ...)")
-    f.add_argument("--drops", type=integer(1), default=1, help="number of droplets to fit")
-    f.add_argument("--steps", type=integer(0), default=60, help="water steps before the caustics")
-    f.add_argument("--size", type=integer(4, MAX_SIZE), default=128, help="water grid N")
+    f.add_argument("--steps", type=integer(0), default=200,
+                   help="water steps before the caustics (default 200, as simulate)")
+    f.add_argument("--size", type=integer(4, MAX_SIZE), default=None,
+                   help="water grid N (default: the target image's size)")
     f.add_argument("--resolution", type=integer(4, MAX_SIZE), default=None, help="caustic map R (default N)")
     f.add_argument("--solver", default="levenberg-marquardt",
                    choices=("levenberg-marquardt", "gauss-newton", "bfgs"))
     f.add_argument("--starts", type=integer(1), default=4, help="random starts, batched with vmap")
     f.add_argument("--freeform", action="store_true", help="fit the heightfield itself")
     f.add_argument("--iterations", type=integer(1), default=200, help="freeform: iterations per stage")
-    f.add_argument("--fit-time", action="store_true",
-                   help="also fit each drop's fall step (smooth relaxation)")
+    add_drop_arguments(f)
     f.add_argument("--out", required=True, help="fit.json (drops) or heights.exr (freeform)")
     f.add_argument("--plot", default=None, help="PNG: fitted caustic, target, convergence")
     f.add_argument("--seed", type=integer(0), default=0)
@@ -61,18 +114,22 @@ def main(args) -> int:
             if plot.suffix.lower() != ".png":
                 raise ValueError(f"must be a .png file, got {str(plot)!r}")
     check_distinct([("--out", out)] + ([("--plot", plot)] if plot else []), [("target", args.target)])
-    resolution = args.resolution if args.resolution is not None else args.size
-    if args.freeform and resolution != args.size:
+    if args.freeform and None not in (args.resolution, args.size) and args.resolution != args.size:
         raise ValueError("--freeform fits the heights on the map grid: --resolution must equal --size")
+    if args.freeform and args.drops == "auto":
+        raise ValueError("--drops auto is a drop fit's option, not --freeform's")
 
     import numpy as np
 
     import jaxcaustics as jc
-    from inverse import fit_drops, fit_heightfield, load_target
+    from inverse import fit_heightfield, load_target
     from inverse.plot import write_summary
 
     with option("target"):
+        resolution = args.resolution if args.resolution is not None else args.size
         target = load_target(args.target, resolution)  # validates the image before any fitting
+    resolution = target.shape[0]
+    size = args.size if args.size is not None else resolution
     if args.freeform:
         say(f"fit {args.target}: freeform {resolution}² heightfield")
         fit = fit_heightfield(target, iterations=args.iterations, verbose=not args.quiet)
@@ -84,22 +141,25 @@ def main(args) -> int:
               f"SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, {fit.iterations} iterations, "
               f"{1e3 * fit.seconds_per_iteration[-1]:.1f} ms/iteration at {h.shape[0]}² (incl. compile)")
     else:
-        say(f"fit {args.target}: {args.drops} drops, {args.steps} steps, {args.size}² water, "
-            f"{resolution}² map, {args.solver}, {args.starts} starts")
-        fit = fit_drops(target, args.drops, steps=args.steps, size=args.size,
-                        solver=args.solver, starts=args.starts, seed=args.seed,
-                        fit_time=args.fit_time, verbose=not args.quiet)
-        data = fit.to_json()
-        data.update({"target": str(args.target), "size": args.size, "resolution": resolution,
-                     "steps": args.steps})
+        fit, data, message = run_drop_fit(args, target, resolution, size, say)
         with option("--out"):
             write_json(out, data)
         image = fit.image
-        print(f"wrote {out}: {args.drops} drops, loss {fit.loss:.3e}, SSIM {fit.ssim:.3f}, "
-              f"PSNR {fit.psnr:.2f} dB, {fit.result}, {fit.iterations} iterations, "
-              f"{fit.wall_time:.1f} s")
+        print(f"wrote {out}: {message}")
     if plot is not None:
         with option("--plot"):
-            write_summary(plot, image, fit.target, fit.history, fit.stage_ends)
+            write_summary(plot, image, fit.target, fit.history, fit.stage_ends,
+                          stage_labels=_stage_labels(fit))
         print(f"wrote {plot} (fitted caustic | target | convergence)")
     return 0
+
+
+def _stage_labels(fit) -> tuple:
+    """Plot labels of a drop fit's stages (`R² map, water /f`); none for other fits."""
+    schedule = getattr(fit, "schedule", ())
+    ends = tuple(getattr(fit, "stage_ends", ()))
+    if not schedule or len(schedule) < len(ends):
+        return ()
+    stages = schedule[len(schedule) - len(ends):]
+    return tuple(f"{r}² map" + (f", water/{f}" if f > 1 else "") + (f", σ {s:g}" if s else "")
+                 for r, s, f in stages)

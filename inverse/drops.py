@@ -1,4 +1,4 @@
-"""`fit_drops`: droplet centres, radii, strengths (and fall times) from a caustic image."""
+"""`fit_drops`: droplet centres, radii, strengths and fall times from a caustic image."""
 
 from __future__ import annotations
 
@@ -6,14 +6,12 @@ import dataclasses
 import time
 from typing import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxcaustics as jc
 from jaxcaustics._checks import (
-    as_float_array,
     check_bool,
     check_callable,
     check_grid_size,
@@ -23,12 +21,41 @@ from jaxcaustics._checks import (
 from jaxcaustics.metrics import caustic_error
 
 from . import init as _init
-from ._solve import STATUS, blur, blur_matrix, make_solver, solve
-from .losses import loss as image_loss, residual as image_residual, ssim_psnr
-from .model import render_drops
+from ._solve import STATUS, blur_matrix, make_solver
+from ._stages import (StageConfig, check_schedule, default_schedule as default_schedule,
+                      fit_stage, stage_water)
 from .config import Optics
+from .losses import loss as image_loss, ssim_psnr
+from .model import render_drops
 from .params import Bounds, check_theta, constrain, unconstrain
-from .targets import load_target, prepare_target, resample
+from .rings import ring_drops
+from .targets import load_target, prepare_target, resample, saturation_level
+
+SUCCESS_ERROR = 0.1
+"""A fit is `"successful"` only when its solver converged and its caustic error
+`‖a − b‖ / ‖b − 1‖` against the target is below this (10 % of the caustic's modulation)."""
+
+AUTO_FACTOR = 0.6
+"""`n_drops="auto"` adds drops while each one lowers the coarse-stage loss to at most this
+fraction of the loss before it."""
+
+STALL_STEPS, STALL_RTOL = 3, 0.05
+"""A stage also ends, as converged, when its loss fell by less than 5 % over the last 3
+solver steps (`inverse._solve.solve`): the slow creep at the noise floor of a quantised
+target, where float32 steps never meet the solver's own tolerances."""
+
+CONVERGED_ERROR = 0.02
+"""A stage also ends, as converged, once its loss is at most `CONVERGED_ERROR²` times flat
+water's (a caustic error of 2 % at the stage's resolution): an absolute tolerance."""
+
+COARSE_ACCEPT = 0.25
+"""Starts are tried in order; once one reaches a coarse loss below this fraction of flat
+water's, the remaining starts of that stage are skipped (the coarse water's own dispersion
+leaves about 0.2 at the true drops of the default pool)."""
+
+RESULTS = ("successful", "not_matched", "max_steps_reached", "nonfinite", "failed")
+"""`DropFit.result`: `"not_matched"` means the solver converged but the caustic error is
+`SUCCESS_ERROR` or more (a local minimum, or a target the model cannot make)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,15 +67,19 @@ class DropFit:
     - `theta`: `(M, 4)` rows `(x, z, radius, strength)`, or `(M, 5)` with the fractional
       `fall_time` (updates) last.
     - `loss`: final `mean((a − b)²)` at full resolution (brightness-normalised if chosen).
-    - `result`: the optimistix outcome of the last stage (`"successful"`, `"max_steps_reached"`,
-      `"nonfinite"`, `"failed"`).
+    - `result`: `"successful"` (the solver converged *and* `caustic_error < success_error`),
+      `"not_matched"` (converged, error too large), `"max_steps_reached"`, `"nonfinite"`,
+      `"failed"`; `solver_result` is the last stage's optimistix outcome alone.
     - `history`: loss before and after every solver step, all stages in order (each stage at
       its own resolution and blur); `stage_ends[k]` is the index of stage `k`'s last entry.
     - `ssim`, `psnr` (dB), `caustic_error` (`‖a − b‖/‖b − 1‖`, `jaxcaustics.metrics`): fit
       `image` vs `target`; NaN for a flat target (no modulation: undefined), `None` in JSON.
     - `iterations`: solver steps, all stages (of the chosen start); `wall_time`: seconds.
-    - `image`, `target`: `(R, R)` fitted caustic and the prepared target (mean 1).
-    - `start_losses`: per start, the loss after the batched stages (the best is kept).
+    - `image`, `target`: `(R, R)` fitted caustic (clipped like the target where the target
+      was saturated) and the prepared target (mean 1).
+    - `start_losses`: per start, the loss after the coarse stages (the best is kept).
+    - `count_losses`: with `n_drops="auto"`, the coarse loss with `0, 1, 2, …` drops.
+    - `stage_seconds`: wall time of each stage (the first call of a shape includes compiling).
     """
 
     drops: jc.Drops
@@ -66,11 +97,20 @@ class DropFit:
     target: np.ndarray
     start_losses: np.ndarray
     solver: str = ""
+    solver_result: str = ""
+    success_error: float = SUCCESS_ERROR
+    count_losses: tuple = ()
+    stage_seconds: tuple = ()
+    schedule: tuple = ()
 
     @property
     def fall_time(self):
         """`(M,)` fractional fall times (updates), or `None` when they were not fitted."""
         return self.theta[:, 4] if self.theta.shape[1] == 5 else None
+
+    @property
+    def successful(self) -> bool:
+        return self.result == "successful"
 
     def to_json(self) -> dict:
         """A JSON-serialisable summary (drops in world units, metrics, history)."""
@@ -84,98 +124,87 @@ class DropFit:
             "drops": drops,
             "loss": self.loss,
             "result": self.result,
+            "solver_result": self.solver_result,
+            "success_error": self.success_error,
             "ssim": self.ssim,
             "psnr": self.psnr,
             "caustic_error": self.caustic_error if np.isfinite(self.caustic_error) else None,
             "iterations": self.iterations,
             "wall_time": self.wall_time,
+            "stage_seconds": list(self.stage_seconds),
             "solver": self.solver,
+            "count_losses": list(self.count_losses),
             "history": [float(v) for v in self.history],
             "stage_ends": list(self.stage_ends),
+            "schedule": [list(s) for s in self.schedule],
         }
 
 
-class _Config(eqx.Module):
-    n: int = eqx.field(static=True)
-    steps: int = eqx.field(static=True)
-    resolution: int = eqx.field(static=True)
-    brightness_independent: bool = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
+START_RADIUS = 0.1
+"""Drop radius (world units) of ring-detection starts (the rings do not tell it)."""
+
+START_STRENGTH = 0.02
+"""|strength| (world units) of ring-detection starts; the first start is all bumps, the
+second all dents, further ones mix signs at random."""
 
 
-@eqx.filter_jit
-def _fit_stage(z0, target, blur_m, water, optics, bounds, solver, config: _Config):
-    """Batched solve of one stage: `z0` `(S, M, K)` → `(z, status, steps, history, loss)`."""
+def _ring_starts(target, n_drops, count, n, steps, water, bounds, fit_time, rng, found=None):
+    """`(count, M, 4|5)` starts from the rings (`inverse.rings`); drops the rings miss start
+    at random places."""
+    from .rings import ring_speed
 
-    def residual(z, args):
-        target, blur_m, water, optics, bounds = args
-        theta = constrain(z, bounds, config.steps)
-        img = render_drops(theta, config.n, config.steps, water, optics, config.resolution)
-        return image_residual(blur(img, blur_m), target,
-                              brightness_independent=config.brightness_independent)
-
-    args = (target, blur_m, water, optics, bounds)
-
-    def one(z):
-        z, status, k, hist = solve(solver, residual, z, args, config.max_steps)
-        r = residual(z, args)
-        return z, status, k, hist, jnp.sum(r * r)
-
-    return jax.vmap(one)(z0)
-
-
-def default_schedule(resolution: int) -> tuple:
-    """Coarse-to-fine stages `((R_k, σ_k), …)`: map resolution and blur σ (pixels of `R_k`).
-
-    All starts at `R/2` blurred by 1 px, then the best at `R` unblurred (each stage is one
-    compilation: two stages keep the first call's compile time down). Below 32² one stage.
-    """
-    stages = [(resolution // 2, 1.0)]
-    stages = [(r, s) for r, s in stages if r >= 16 and resolution % r == 0]
-    return tuple(stages) + ((resolution, 0.0),)
-
-
-def check_schedule(schedule, resolution: int) -> tuple:
-    """A non-empty sequence of `(R_k, σ_k)` pairs: `R_k` integers >= 4 dividing or equal to
-    the target resolution's chain, `σ_k >= 0` finite pixels, the last `R_k` = `resolution`."""
-    if isinstance(schedule, (str, bytes)) or not hasattr(schedule, "__len__"):
-        raise TypeError(f"schedule must be a sequence of (resolution, sigma) pairs, got {schedule!r}")
-    stages = tuple(schedule)
-    if not stages:
-        raise ValueError("schedule must have at least one (resolution, sigma) stage, got an empty one")
-    out = []
-    for k, stage in enumerate(stages):
-        if isinstance(stage, (str, bytes)) or not hasattr(stage, "__len__") or len(stage) != 2:
-            raise ValueError(f"schedule[{k}] must be a (resolution, sigma) pair, got {stage!r}")
-        rk = check_grid_size(f"schedule[{k}] resolution", stage[0], minimum=4)
-        sk = float(check_scalar(f"schedule[{k}] sigma", stage[1], ge=0))
-        out.append((rk, sk))
-    if out[-1][0] != resolution:
-        raise ValueError(f"the last schedule stage must be the target resolution {resolution}, "
-                         f"got {stages[-1]}")
-    return tuple(out)
+    coupling = float(np.asarray(water.coupling))
+    if found is None:
+        found = ring_drops(target, n_drops, steps, n, coupling=coupling, radius=START_RADIUS)
+    m = n_drops
+    base = np.zeros((m, 5))
+    base[:, 2], base[:, 3] = START_RADIUS, START_STRENGTH
+    k = min(m, found.shape[0])
+    base[:k, [0, 1, 4]] = found[:k]
+    if k < m:
+        base[k:, :2] = rng.uniform(-0.6, 0.6, (m - k, 2))
+        base[k:, 4] = 0.25 * steps
+    shift = START_RADIUS / ring_speed(coupling, n, START_RADIUS)  # a dent's ring runs ahead
+    out = np.repeat(base[None], count, axis=0)
+    for s in range(1, count):
+        if s == 1:
+            out[s, :, 3] = -START_STRENGTH
+            out[s, :, 4] += shift
+        else:
+            sign = rng.choice([-1.0, 1.0], m)
+            out[s, :, 3] = sign * START_STRENGTH
+            out[s, :, 4] += np.where(sign < 0, shift, 0.0) + rng.normal(0, 0.1 * shift, m)
+            out[s, :, :2] += rng.normal(0, 0.01, (m, 2))
+    c = 0.9 * float(bounds.center)
+    out[..., :2] = np.clip(out[..., :2], -c, c)
+    out[..., 4] = np.clip(out[..., 4], 0.0, max(steps - 1, 0))
+    return out if fit_time else out[..., :4]
 
 
-def _init_theta(init, target, n_drops, n, steps, water, optics, bounds, fit_time, rng, dtype):
-    """Physical start `(M, 4|5)` from `init` ("auto", "random", Drops or an array)."""
+def _init_thetas(init, target, n_drops, count, n, steps, water, optics, bounds, fit_time, rng,
+                 dtype):
+    """Physical starts `(S, M, 4|5)` from `init` ("auto"/"rings", "matched", "random", Drops
+    or an array)."""
     k = 5 if fit_time else 4
     if isinstance(init, str):
+        if init in ("auto", "rings"):
+            return _ring_starts(target, n_drops, count, n, steps, water, bounds, fit_time, rng)
         if init == "random":
-            return _init.random_drops(n_drops, bounds, rng, steps=steps if fit_time else None)
-        if init != "auto":
-            raise ValueError(f"init must be 'auto', 'random', a Drops or an (M, 4|5) array, got {init!r}")
+            theta = _init.random_drops(n_drops, bounds, rng, steps=steps if fit_time else None)
+            return _init.jitter(theta, count, bounds, rng)
+        # "matched": today's matched filter (drops at step 0)
         r = target.shape[0]
         templates = {}
         for radius in _init.TEMPLATE_RADII:
             if not float(bounds.radius[0]) <= radius <= float(bounds.radius[1]):
                 continue
-            theta = jnp.asarray([[0.0, 0.0, radius, _init.TEMPLATE_STRENGTH]], dtype)
-            img = np.asarray(render_drops(theta, n, steps, water, optics, r), np.float64)
+            th = jnp.asarray([[0.0, 0.0, radius, _init.TEMPLATE_STRENGTH]], dtype)
+            img = np.asarray(render_drops(th, n, steps, water, optics, r), np.float64)
             templates[radius] = (img - img.mean()) / _init.TEMPLATE_STRENGTH
         theta = _init.matched_drops(target, templates, n_drops, bounds)
         if fit_time:
             theta = np.concatenate([theta, np.zeros((n_drops, 1))], axis=1)
-        return theta
+        return _init.jitter(theta, count, bounds, rng)
     if isinstance(init, jc.Drops):
         cols = [np.asarray(init.center), np.asarray(init.radius)[:, None],
                 np.asarray(init.strength)[:, None]]
@@ -190,12 +219,15 @@ def _init_theta(init, target, n_drops, n, steps, water, optics, bounds, fit_time
     if theta.shape != (n_drops, k):
         raise ValueError(f"init must describe n_drops={n_drops} drops, shape ({n_drops}, {k}), "
                          f"got {theta.shape}")
-    return theta
+    return _init.jitter(theta, count, bounds, rng)
+
+
+INITS = ("auto", "rings", "matched", "random")
 
 
 def fit_drops(
     target,
-    n_drops: int,
+    n_drops,
     *,
     steps: int,
     size: int | None = None,
@@ -205,7 +237,7 @@ def fit_drops(
     init="auto",
     solver="levenberg-marquardt",
     starts: int = 4,
-    fit_time: bool = False,
+    fit_time: bool = True,
     brightness_independent: bool = True,
     schedule=None,
     bounds: Bounds | None = None,
@@ -216,53 +248,75 @@ def fit_drops(
     callback: Callable[[dict], None] | None = None,
     verbose: bool = False,
     dtype=None,
+    success_error: float = SUCCESS_ERROR,
+    saturation="auto",
+    progress: bool = False,
+    max_drops: int = 8,
+    auto_factor: float = AUTO_FACTOR,
 ) -> DropFit:
-    """Fit `n_drops` droplets so that `floor_caustics(simulate(…))` reproduces `target`.
+    """Fit droplets so that `floor_caustics(simulate(…))` reproduces `target`.
 
-    The drops land on flat resting water (or at fitted fractional fall times, `fit_time`),
-    then `steps` updates of `water` run on an `(size, size)` grid; the floor caustics under
-    `optics` are compared with the target at each stage of a coarse-to-fine `schedule`
-    (blurred, lower-resolution maps first), from `starts` starting points solved together
-    (`vmap`); the best start after the coarse stages is refined at full resolution.
+    Each drop falls at a fitted fractional update (`fit_time`, the default; a smooth two-step
+    relaxation, `inverse.model`) onto resting water, then `steps` updates of `water` run on
+    an `(size, size)` grid; the floor caustics under `optics` are compared with the target at
+    each stage of a coarse-to-fine `schedule` (coarser water in space and time, lower map
+    resolution and blur first). Starts come from the target's caustic rings (`inverse.rings`:
+    centres and fall times before any gradient step); the best start after the coarse stages
+    is refined at full resolution.
 
     **Arguments:**
 
     - `target`: an image array `(H, H)` or `(H, H, C)` (non-negative; RGB → Rec. 709
       luminance) or a path that `jaxcaustics.read_image` reads. Resampled to `resolution`
       (default `H`) and normalised to mean 1.
-    - `n_drops`: number of drops `M ≥ 0` (0: flat water, nothing to fit).
-    - `steps`: water updates after the drops land (static).
+    - `n_drops`: number of drops `M ≥ 0` (0: flat water, nothing to fit), or `"auto"`: add
+      drops (ring candidates, best first, at most `max_drops`) while each lowers the coarse
+      loss to at most `auto_factor` (default `AUTO_FACTOR`) of the loss before it.
+    - `steps`: water updates after the start (static).
     - `size`: water grid `N` (default the target resolution).
     - `water`: `jaxcaustics.WaterParams` (default `None`: `WaterParams()`); `optics`:
       `inverse.Optics` (default `Optics()`); both built at call time.
-    - `init`: `"auto"` (matched filter on the target, `inverse.init`), `"random"`, a
-      `jaxcaustics.Drops` or an `(M, 4|5)` array `(x, z, radius, strength[, fall_time])`.
-      Further starts are random perturbations of it.
-    - `solver`: `"levenberg-marquardt"`, `"gauss-newton"` (optimistix least squares on the
-      pixel residual), `"bfgs"` (optimistix minimise on the scalar loss) or an optimistix
-      solver instance (then `rtol`/`atol` are its own).
-    - `fit_time`: also fit each drop's fall time (smooth two-step relaxation, `inverse.model`).
+    - `init`: `"auto"` / `"rings"` (ring detection), `"matched"` (the matched filter,
+      `inverse.init`, drops at update 0), `"random"`, a `jaxcaustics.Drops` or an `(M, 4|5)`
+      array `(x, z, radius, strength[, fall_time])` (further starts perturb it).
+    - `solver`: `"levenberg-marquardt"`, `"gauss-newton"`, `"bfgs"` or an optimistix solver
+      instance (then `rtol`/`atol` are its own).
+    - `starts`: starting points tried in the coarse stages (one compiled program serves all).
+    - `fit_time`: fit each drop's fall time (default); `False` pins every drop to update 0.
     - `brightness_independent`: compare `img/mean(img)` with `target/mean(target)`.
-    - `schedule`: `((R_k, σ_k), …)` stages, see `default_schedule`.
+    - `schedule`: `((R_k, σ_k[, f_k]), …)` stages, see `default_schedule`.
     - `bounds`: `inverse.Bounds` physical ranges (by reparameterisation; default `Bounds()`).
     - `max_steps`: solver steps per stage (>= 1); `rtol`, `atol`: solver tolerances, finite
       and > 0 (last stage; coarse stages use 10× looser ones).
+    - `success_error`: caustic-error threshold of a `"successful"` result (default 0.1).
+    - `saturation`: `"auto"` detects a clipped target (`inverse.targets.saturation_level`)
+      and clips the model alike; `None` never; a number is the level (target units).
     - `callback`: called after each stage with a dict (`stage`, `resolution`, `sigma`,
-      `losses`, `steps`, `seconds`); `verbose` prints the same.
+      `factor`, `losses`, `loss`, `steps`, `seconds`, `image`); `verbose` prints the same;
+      `progress` shows a tqdm bar (one tick per start and stage) with the current loss.
 
     **Returns:** a `DropFit`.
     """
     started = time.perf_counter()
-    n_drops = check_int("n_drops", n_drops, minimum=0)
+    auto = isinstance(n_drops, str)
+    if auto:
+        if n_drops != "auto":
+            raise ValueError(f"n_drops must be an integer >= 0 or 'auto', got {n_drops!r}")
+    else:
+        n_drops = check_int("n_drops", n_drops, minimum=0)
     steps = check_int("steps", steps, minimum=0)
     starts = check_int("starts", starts, minimum=1)
     max_steps = check_int("max_steps", max_steps, minimum=1)
+    max_drops = check_int("max_drops", max_drops, minimum=1)
     seed = check_int("seed", seed, minimum=0)
     rtol = float(check_scalar("rtol", rtol, gt=0))
     atol = float(check_scalar("atol", atol, gt=0))
+    success_error = float(check_scalar("success_error", success_error, gt=0))
+    auto_factor = float(check_scalar("auto_factor", auto_factor, gt=0, lt=1))
     fit_time = check_bool("fit_time", fit_time)
     brightness_independent = check_bool("brightness_independent", brightness_independent)
     verbose = check_bool("verbose", verbose)
+    progress = check_bool("progress", progress)
     check_callable("callback", callback)
     water = jc.WaterParams() if water is None else water
     optics = Optics() if optics is None else optics
@@ -279,56 +333,152 @@ def fit_drops(
         target = prepare_target(target, resolution)
     r = target.shape[0]
     n = r if size is None else check_grid_size("size", size, minimum=4)
-    schedule = default_schedule(r) if schedule is None else check_schedule(schedule, r)
+    schedule = (default_schedule(r, n, steps) if schedule is None
+                else check_schedule(schedule, r, n))
     make_solver(solver, rtol, atol)  # checks the name or type
-    if isinstance(init, str) and init not in ("auto", "random"):
-        raise ValueError(f"init must be 'auto', 'random', a Drops or an (M, 4|5) array, got {init!r}")
+    if isinstance(init, str) and init not in INITS:
+        raise ValueError(f"init must be one of {INITS}, a Drops or an (M, 4|5) array, got {init!r}")
+    if auto and not (isinstance(init, str) and init in ("auto", "rings")):
+        raise ValueError("n_drops='auto' takes its candidates from the rings: init must be 'auto'")
+    if isinstance(saturation, str):
+        if saturation != "auto":
+            raise ValueError(f"saturation must be 'auto', None or a level > 1, got {saturation!r}")
+        level = saturation_level(target)
+    elif saturation is None:
+        level = float("inf")
+    else:
+        level = float(check_scalar("saturation", saturation, gt=1))
     dtype = dtype or jnp.result_type(float)
     rng = np.random.default_rng(seed)
+    k_cols = 5 if fit_time else 4
+    run = _Stages(target, schedule, n, steps, water, optics, bounds, level, solver, rtol, atol,
+                  brightness_independent, max_steps, dtype)
 
+    count_losses = ()
+    first = 0
+    if auto:
+        found = ring_drops(target, None, steps, n, coupling=float(np.asarray(water.coupling)),
+                           radius=START_RADIUS)[:max_drops]
+        m_pad = max(1, found.shape[0])
+        base = _ring_starts(target, m_pad, 1, n, steps, water, bounds, fit_time, rng, found)[0]
+        z_all = np.asarray(unconstrain(base, bounds, steps))
+        losses, z_cur, chosen = [run.flat_loss(0)], z_all, 0
+        for m in range(1, m_pad + 1):
+            mask = np.r_[np.ones(m), np.zeros(m_pad - m)]
+            out = run(0, z_cur, mask)
+            losses.append(out["loss"])
+            if verbose:
+                print(f"  auto: {m} drops, coarse loss {out['loss']:.3e}")
+            if not out["loss"] <= auto_factor * losses[-2]:
+                break
+            chosen, z_cur = m, np.concatenate([out["z"][:m], z_all[m:]])
+        count_losses = tuple(float(v) for v in losses)
+        n_drops = chosen
+        zs = [z_cur[:chosen]]
+        first = 1 if len(schedule) > 1 else 0
     if n_drops == 0:
-        theta = np.zeros((0, 5 if fit_time else 4))
-        return _result(theta, target, n, steps, water, optics, brightness_independent, "successful",
-                       np.asarray([]), (), 0, started, np.zeros(1), str(solver), dtype)
+        theta = np.zeros((0, k_cols))
+        image = np.ones_like(target)
+        return _result(theta, target, image, brightness_independent, "successful", "successful",
+                       success_error, [], (), 0, started, np.zeros(1), str(solver),
+                       count_losses, (), schedule)
+    if not auto:
+        thetas = _init_thetas(init, target, n_drops, starts, n, steps, water, optics, bounds,
+                              fit_time, rng, dtype)
+        zs = [np.asarray(unconstrain(t, bounds, steps)) for t in thetas]
 
-    theta0 = _init_theta(init, target, n_drops, n, steps, water, optics, bounds, fit_time, rng, dtype)
-    thetas = _init.jitter(theta0, starts, bounds, rng)
-    z = jnp.asarray(np.stack([np.asarray(unconstrain(t, bounds, steps)) for t in thetas]), dtype)
-    histories, stage_ends, total_steps, status = [], [], 0, 0
-    start_losses = np.zeros(starts)
-    for k, (rk, sigma) in enumerate(schedule):
-        last = k == len(schedule) - 1
-        t_stage = time.perf_counter()
-        if last and z.shape[0] > 1:
-            z = z[int(np.argmin(start_losses))][None]
-        tk = jnp.asarray(_stage_target(target, rk, sigma), dtype)
-        bm = blur_matrix(rk, sigma, dtype)
-        tol = 1.0 if last else 10.0
-        slv = make_solver(solver, rtol * tol, atol * tol)
-        cfg = _Config(n, steps, rk, bool(brightness_independent), max_steps)
-        z, st, ks, hist, losses = jax.block_until_ready(
-            _fit_stage(z, tk, bm, water, optics, bounds, slv, cfg))
-        losses = np.asarray(losses)
-        if not last:
-            start_losses = np.where(np.isfinite(losses), losses, np.inf)
-        best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
-        h = np.asarray(hist[best])
-        h = h[np.isfinite(h)]
-        histories.append(h)
-        stage_ends.append(sum(len(x) for x in histories) - 1)
-        total_steps += int(ks[best])
-        status = int(st[best])
-        info = {"stage": k, "resolution": rk, "sigma": sigma, "losses": losses.tolist(),
-                "steps": np.asarray(ks).tolist(), "seconds": time.perf_counter() - t_stage}
-        if callback is not None:
-            callback(info)
-        if verbose:
-            print(f"  stage {k}: {rk}² σ={sigma:g} px  best loss {losses[best]:.3e}  "
-                  f"steps {int(ks[best])}  ({info['seconds']:.1f} s, {len(losses)} starts)")
-    theta = np.asarray(constrain(z[0], bounds, steps), np.float64)
-    return _result(theta, target, n, steps, water, optics, brightness_independent, STATUS[status],
-                   np.concatenate(histories), tuple(stage_ends), total_steps, started,
-                   start_losses, str(solver), dtype)
+    from tqdm.auto import tqdm
+
+    ticks = sum(len(zs) if k < len(schedule) - 1 else 1 for k in range(first, len(schedule)))
+    bar = tqdm(total=ticks, desc="fit drops", unit="solve", disable=not progress, leave=False)
+    histories, stage_ends, stage_seconds, total_steps = [], [], [], 0
+    start_losses = np.zeros(len(zs))
+    ones = np.ones(n_drops)
+    try:
+        for k in range(first, len(schedule)):
+            rk, sigma, fk = schedule[k]
+            last = k == len(schedule) - 1
+            t_stage = time.perf_counter()
+            if last and len(zs) > 1:
+                zs = [zs[int(np.argmin(start_losses))]]
+            outs = []
+            for j, z in enumerate(zs):
+                outs.append(run(k, z, ones))
+                bar.update(1)
+                bar.set_postfix(stage=k, loss=f"{min(o['loss'] for o in outs):.3e}")
+                if not last and outs[-1]["loss"] < COARSE_ACCEPT * run.flat_loss(k):
+                    bar.update(len(zs) - j - 1)
+                    break
+            losses = np.asarray([o["loss"] for o in outs])
+            finite = np.where(np.isfinite(losses), losses, np.inf)
+            if not last:
+                start_losses = finite
+            best = int(np.argmin(finite))
+            zs = [o["z"] for o in outs]
+            h = outs[best]["history"]
+            histories.append(h[np.isfinite(h)])
+            stage_ends.append(sum(len(x) for x in histories) - 1)
+            total_steps += outs[best]["steps"]
+            status = outs[best]["status"]
+            stage_seconds.append(time.perf_counter() - t_stage)
+            info = {"stage": k, "resolution": rk, "sigma": sigma, "factor": fk,
+                    "losses": losses.tolist(), "loss": float(finite[best]),
+                    "steps": [o["steps"] for o in outs], "seconds": stage_seconds[-1],
+                    "image": outs[best]["image"],
+                    "theta": np.asarray(constrain(jnp.asarray(zs[best]), bounds, steps))}
+            if callback is not None:
+                callback(info)
+            if verbose:
+                bar.write(f"  stage {k}: {rk}² map σ={sigma:g} px, water /{fk}: best loss "
+                          f"{finite[best]:.3e}, {outs[best]['steps']} steps "
+                          f"({stage_seconds[-1]:.1f} s, {len(losses)} starts)")
+    finally:
+        bar.close()
+    theta = np.asarray(constrain(jnp.asarray(zs[best]), bounds, steps), np.float64)
+    image = np.asarray(outs[best]["image"], np.float64)
+    return _result(theta, target, image, brightness_independent, STATUS[status], None,
+                   success_error, np.concatenate(histories), tuple(stage_ends), total_steps,
+                   started, start_losses, str(solver), count_losses, tuple(stage_seconds),
+                   schedule)
+
+
+class _Stages:
+    """Per-stage data (targets, blur, coarse water, configuration) built once; `run(k, z,
+    mask)` solves stage `k` from one start through its compiled program."""
+
+    def __init__(self, target, schedule, n, steps, water, optics, bounds, level, solver, rtol,
+                 atol, bi, max_steps, dtype):
+        self.stages = []
+        for k, (rk, sigma, fk) in enumerate(schedule):
+            last = k == len(schedule) - 1
+            tol = 1.0 if last else 10.0
+            t = _stage_target(target, rk, sigma)
+            self.stages.append(dict(
+                target=jnp.asarray(t, dtype), target_np=t,
+                blur=blur_matrix(rk, sigma, dtype),
+                water=stage_water(water, fk),
+                solver=make_solver(solver, rtol * tol, atol * tol),
+                floor=jnp.asarray(CONVERGED_ERROR**2 * float(np.mean((t / t.mean() - 1) ** 2)),
+                                  dtype),
+                config=StageConfig(n // fk, max(1, round(steps / fk)) if steps else 0, steps, rk,
+                                   bool(bi), max_steps, STALL_STEPS, STALL_RTOL),
+            ))
+        self.optics, self.bounds = optics, bounds
+        self.level = jnp.asarray(level, dtype)
+        self.dtype = dtype
+
+    def flat_loss(self, k) -> float:
+        t = self.stages[k]["target_np"]
+        return float(np.mean((t / t.mean() - 1) ** 2))
+
+    def __call__(self, k, z, mask) -> dict:
+        s = self.stages[k]
+        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(
+            jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"], s["blur"],
+            s["water"], self.optics, self.bounds, self.level, s["floor"], s["solver"],
+            s["config"]))
+        return {"z": np.asarray(z), "status": int(st), "steps": int(ks),
+                "history": np.asarray(hist), "loss": float(loss), "image": np.asarray(img)}
 
 
 def _stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarray:
@@ -338,18 +488,24 @@ def _stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarr
 
 
 def _caustic_error(image, target) -> float:
-    """`jaxcaustics.metrics.caustic_error`, NaN for a flat target (undefined there)."""
+    """`jaxcaustics.metrics.caustic_error` of the mean-1 `image`, NaN for a flat target."""
     if not np.any(np.asarray(target) != 1.0):
         return float("nan")
+    image = np.asarray(image, np.float64)
+    image = image / image.mean() if image.mean() > 0 else image
     return float(caustic_error(jnp.asarray(image), jnp.asarray(target)))
 
 
-def _result(theta, target, n, steps, water, optics, bi, result, history, stage_ends, iterations,
-            started, start_losses, solver, dtype):
-    r = target.shape[0]
-    image = np.asarray(render_drops(jnp.asarray(theta, dtype), n, steps, water, optics, r), np.float64)
+def _result(theta, target, image, bi, solver_result, result, success_error, history,
+            stage_ends, iterations, started, start_losses, solver, count_losses, stage_seconds,
+            schedule):
     final = float(image_loss(jnp.asarray(image), jnp.asarray(target), brightness_independent=bi))
     ssim, psnr = ssim_psnr(image, target)
+    error = _caustic_error(image, target)
+    if result is None:
+        result = solver_result
+        if solver_result == "successful" and not (np.isnan(error) or error < success_error):
+            result = "not_matched"
     if theta.shape[0]:
         step = np.round(theta[:, 4]).astype(np.int32) if theta.shape[1] == 5 else None
         drops = jc.Drops(theta[:, :2], theta[:, 2], theta[:, 3], step)
@@ -357,7 +513,9 @@ def _result(theta, target, n, steps, water, optics, bi, result, history, stage_e
         drops = None
     return DropFit(
         drops=drops, theta=theta, loss=final, result=result, history=np.asarray(history),
-        stage_ends=stage_ends, ssim=ssim, psnr=psnr, caustic_error=_caustic_error(image, target),
+        stage_ends=stage_ends, ssim=ssim, psnr=psnr, caustic_error=error,
         iterations=iterations, wall_time=time.perf_counter() - started, image=image,
         target=target, start_losses=np.asarray(start_losses), solver=solver,
+        solver_result=solver_result, success_error=success_error,
+        count_losses=count_losses, stage_seconds=stage_seconds, schedule=tuple(schedule),
     )

@@ -68,3 +68,15 @@ def ssim_psnr(image, target) -> tuple[float, float]:
     mse = float(np.mean((a - b) ** 2))
     psnr = PSNR_CAP if mse == 0 else float(peak_signal_noise_ratio(b, a, data_range=data_range))
     return ssim, min(psnr, PSNR_CAP)
+
+
+def saturate(image, level) -> jnp.ndarray:
+    """`image` clipped the way a saturated target was: at `L` with `L / mean(min(image, L))` ≈
+    `level` (one fixed-point step from `L = level`), so that after normalising to mean 1 the
+    clipped pixels sit at `level` like the target's. `level = inf` leaves `image` unchanged.
+
+    A PNG keeps `[0, 2]` of the relative irradiance (`jaxcaustics.image.caustics_to_image`):
+    the folds of strong drops are cut off there, and a fit must not try to reproduce them."""
+    level = jnp.asarray(level, image.dtype)
+    clipped = jnp.minimum(image, level)
+    return jnp.minimum(image, level * jnp.mean(clipped))

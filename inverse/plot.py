@@ -9,9 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def summary_figure(image, target, history, stage_ends=()):
+def summary_figure(image, target, history, stage_ends=(), *, stage_labels=()):
     """A matplotlib `Figure`: the fitted caustic and the target (one grey scale,
-    `[0, max(target)]`), and the loss against the iteration (log scale, stage ends dashed)."""
+    `[0, max(target)]`), and the loss against the iteration (log scale, stage ends dashed,
+    each stage shaded alternately and named by `stage_labels` when given: a stage's loss is
+    measured at its own resolution and blur, so the curve may jump where a stage starts)."""
     from matplotlib.figure import Figure
 
     image, target = np.asarray(image, np.float64), np.asarray(target, np.float64)
@@ -31,18 +33,29 @@ def summary_figure(image, target, history, stage_ends=()):
     ax_loss.plot(it[ok], history[ok], color="tab:red", lw=1.5, label="loss")
     for k, end in enumerate(tuple(stage_ends)[:-1]):
         ax_loss.axvline(end, color="0.6", ls="--", lw=1, label="stage end" if k == 0 else None)
+    labels = tuple(stage_labels)
+    begin = 0
+    for k, end in enumerate(tuple(stage_ends)):
+        if k % 2:
+            ax_loss.axvspan(begin, end, color="0.93", lw=0)
+        if k < len(labels):
+            ax_loss.text((begin + end) / 2, 1.0, labels[k], transform=ax_loss.get_xaxis_transform(),
+                         ha="center", va="bottom", fontsize=7, color="0.3")
+        begin = end
     if ok.any():
         ax_loss.set_yscale("log")
     ax_loss.set_xlabel("iteration")
     ax_loss.set_ylabel("loss")
-    ax_loss.set_title("convergence")
+    ax_loss.set_title("convergence", pad=14 if labels else 6)
     ax_loss.grid(True, which="both", alpha=0.3)
     ax_loss.legend(loc="upper right")
     return fig
 
 
-def write_summary(path, image, target, history, stage_ends=(), *, dpi: int = 100) -> None:
+def write_summary(path, image, target, history, stage_ends=(), *, stage_labels=(),
+                  dpi: int = 100) -> None:
     """Draw `summary_figure` and write it to `path` (PNG, PDF, SVG) atomically, verified."""
     from jaxcaustics.image import write_figure
 
-    write_figure(path, summary_figure(image, target, history, stage_ends), dpi=dpi)
+    write_figure(path, summary_figure(image, target, history, stage_ends,
+                                      stage_labels=stage_labels), dpi=dpi)

@@ -153,3 +153,17 @@ def logo_target(resolution: int = 128, *, background: float = 0.3) -> np.ndarray
     img[rr, cc] = 1.0
     img = resample(img, r) + background
     return img / img.mean()
+
+
+def saturation_level(target, *, fraction: float = 2e-3, tolerance: float = 1e-3) -> float:
+    """The level at which a mean-1 target was clipped (an 8/16-bit image whose brightest
+    pixels all sit at its maximum), or `inf` when it was not.
+
+    Clipped when at least `fraction` of the pixels (and 4) lie within `tolerance` (relative)
+    of the maximum; a smooth caustic has only a few pixels at its peak."""
+    t = np.asarray(target, np.float64)
+    top = float(t.max())
+    if top <= 1.0:
+        return float("inf")
+    at_top = int(np.sum(t >= top * (1 - tolerance)))
+    return top if at_top >= max(4, fraction * t.size) else float("inf")

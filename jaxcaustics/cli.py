@@ -206,6 +206,9 @@ def main(argv=None) -> int:
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     prefix = f"jaxcaustics {args.command}: error:"
+    from .compile_cache import enable_compile_cache
+
+    enable_compile_cache()  # first runs are compile-bound; JAXCAUSTICS_NO_COMPILE_CACHE=1 opts out
     try:
         return args.func(args)
     except (ValueError, TypeError) as e:

@@ -382,3 +382,35 @@ def test_unwritable_caustics_output_fails_before_work(tmp_path, capsys):
     assert cli.main(args) == 2
     assert "missing" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_compile_cache_helper_opt_out_and_existing_folder(tmp_path, monkeypatch):
+    """The command line turns JAX's persistent cache on in the user's cache folder, keeps a
+    folder already configured (here: the test suite's), and the opt-out leaves it alone."""
+    import jax
+
+    from jaxcaustics import compile_cache
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compile_cache.default_cache_dir() == tmp_path / "jaxcaustics" / "jax"
+    monkeypatch.setenv(compile_cache.OPT_OUT, "1")
+    assert compile_cache.enable_compile_cache() is None
+    monkeypatch.delenv(compile_cache.OPT_OUT)
+    before = jax.config.jax_compilation_cache_dir
+    assert before  # tests/conftest.py configures one
+    assert compile_cache.enable_compile_cache() == type(tmp_path)(before)
+    assert jax.config.jax_compilation_cache_dir == before
+    assert not (tmp_path / "jaxcaustics").exists()  # nothing made when a folder is set
+
+
+def test_fit_drops_auto_and_fit_time_options_parse():
+    from inverse.cli import drop_count
+
+    p = cli.build_parser(["fit"])
+    args = p.parse_args(["fit", "t.png", "--drops", "auto", "--out", "f.json"])
+    assert args.drops == "auto" and args.fit_time is True and args.size is None
+    assert args.steps == 200  # as jaxcaustics simulate
+    args = p.parse_args(["fit", "t.png", "--drops", "3", "--no-fit-time", "--out", "f.json"])
+    assert args.drops == 3 and args.fit_time is False
+    with pytest.raises(Exception, match=">= 1"):
+        drop_count("0")

@@ -43,9 +43,10 @@ def test_recovers_one_drop(solver):
     assert fit.iterations > 0 and fit.wall_time > 0
 
 
-def test_recovers_two_drops_from_auto_start():
+def test_recovers_two_drops_from_matched_filter_start():
     target = inv.synthetic_target(TWO, N, STEPS)
-    fit = inv.fit_drops(target, 2, steps=STEPS, solver="gauss-newton", starts=2, max_steps=40)
+    fit = inv.fit_drops(target, 2, steps=STEPS, solver="gauss-newton", starts=2, max_steps=40,
+                        init="matched", fit_time=False)
     center_err, strength_err = recovery(TWO, fit.theta)
     assert center_err < 0.02 and strength_err < 0.05, fit.theta
     assert fit.ssim > 0.99
@@ -108,7 +109,7 @@ def test_one_caustic_error():
 def test_zero_drops_is_well_defined():
     target = inv.synthetic_target(ONE, N, STEPS)
     fit = inv.fit_drops(target, 0, steps=STEPS)
-    assert fit.theta.shape == (0, 4) and fit.iterations == 0 and np.isfinite(fit.loss)
+    assert fit.theta.shape == (0, 5) and fit.iterations == 0 and np.isfinite(fit.loss)
     assert fit.loss == pytest.approx(np.mean((target / target.mean() - 1) ** 2))
 
 
