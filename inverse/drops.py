@@ -39,8 +39,8 @@ AUTO_FACTOR = 0.6
 """`n_drops="auto"` adds drops while each one lowers the coarse-stage loss to at most this
 fraction of the loss before it."""
 
-STALL_STEPS, STALL_RTOL = 3, 0.05
-"""A stage also ends, as converged, when its loss fell by less than 5 % over the last 3
+STALL_STEPS, STALL_RTOL = 3, 0.01
+"""A stage also ends, as converged, when its loss fell by less than 1 % over the last 3
 solver steps (`inverse._solve.solve`): the slow creep at the noise floor of a quantised
 target, where float32 steps never meet the solver's own tolerances."""
 

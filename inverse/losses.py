@@ -78,5 +78,7 @@ def saturate(image, level) -> jnp.ndarray:
     A PNG keeps `[0, 2]` of the relative irradiance (`jaxcaustics.image.caustics_to_image`):
     the folds of strong drops are cut off there, and a fit must not try to reproduce them."""
     level = jnp.asarray(level, image.dtype)
-    clipped = jnp.minimum(image, level)
-    return jnp.minimum(image, level * jnp.mean(clipped))
+    on = jnp.isfinite(level)
+    safe = jnp.where(on, level, 1.0)  # no inf inside: min's JVP multiplies tangents by masks
+    clipped = jnp.minimum(image, safe * jnp.mean(jnp.minimum(image, safe)))
+    return jnp.where(on, clipped, image)
