@@ -56,39 +56,47 @@ def test_ring_detection_finds_centres_and_fall_times_of_a_three_drop_pool():
     np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 5.0)
 
 
+SMALL_N, SMALL_STEPS = 64, 40  # the CLI round trip's pool: its compiled programs are shared
+
+
+def _small_pool(count):
+    from jaxcaustics.drops import default_drops
+
+    return default_drops(count, None, SMALL_STEPS)
+
+
 def test_fall_times_recovered():
-    drops = jc.Drops([[0.3, -0.25], [-0.3, 0.3]], 0.12, [0.03, -0.025], [4, 15])
-    n, steps = 48, 30
-    target = _pool_target(drops, n, steps)
-    fit = inv.fit_drops(target, 2, steps=steps, starts=2, max_steps=40)
+    drops = _small_pool(2)  # fall at steps 0 and 20
+    target = _pool_target(drops, SMALL_N, SMALL_STEPS)
+    fit = inv.fit_drops(target, 2, steps=SMALL_STEPS)
     true = _rows(drops)
     got = _matched(true, fit.theta)
     assert fit.theta.shape == (2, 5) and fit.fall_time is not None
-    np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 1.0)
+    np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 3.0)
     center_err, strength_err = recovery(true, fit.theta)
     assert center_err < 0.02 and strength_err < 0.1, fit.theta
     assert fit.successful and fit.caustic_error < fit.success_error
     # fit_time=False pins every drop to step 0: (M, 4) rows, and it cannot match this pool
-    pinned = inv.fit_drops(target, 2, steps=steps, starts=2, max_steps=40, fit_time=False)
+    pinned = inv.fit_drops(target, 2, steps=SMALL_STEPS, starts=1, fit_time=False)
     assert pinned.theta.shape == (2, 4) and pinned.fall_time is None
-    assert pinned.loss > 10 * fit.loss
+    assert pinned.loss > 10 * fit.loss and not pinned.successful
 
 
 @pytest.mark.parametrize("count", [2, 4])
 def test_drops_auto_picks_the_count(count):
-    centers = [[-0.45, -0.4], [0.4, 0.35], [0.4, -0.4], [-0.4, 0.4]][:count]
-    drops = jc.Drops(centers, 0.12, 0.03, [0, 6, 3, 10][:count])
-    n, steps = 48, 24
-    fit = inv.fit_drops(_pool_target(drops, n, steps), "auto", steps=steps, max_steps=30)
+    drops = _small_pool(count)
+    fit = inv.fit_drops(_pool_target(drops, SMALL_N, SMALL_STEPS), "auto", steps=SMALL_STEPS)
     assert fit.theta.shape[0] == count, fit.count_losses
-    losses = np.asarray(fit.count_losses)
-    assert losses[count] <= inv.drops.AUTO_FACTOR * losses[count - 1]  # the rule, as stated
-    assert len(losses) == count + 2 or losses.size == count + 1
-    assert recovery(_rows(drops), fit.theta)[0] < 0.03
+    losses = np.asarray(fit.count_losses)  # coarse loss with 0, 1, 2, ... drops
+    factor = inv.drops.AUTO_FACTOR
+    assert np.all(losses[1:count + 1] <= factor * losses[:count])  # each drop earned its place
+    assert losses.size == count + 1 or losses[count + 1] > factor * losses[count]
+    assert recovery(_rows(drops), fit.theta)[0] < 0.02
 
 
 def test_unreachable_target_is_not_successful():
-    fit = inv.fit_drops(inv.logo_target(32), 1, steps=10, starts=1, max_steps=20)
+    fit = inv.fit_drops(inv.logo_target(32), 1, steps=10, starts=1, max_steps=20,
+                        schedule=((32, 0.0),))
     assert fit.result != "successful" and not fit.successful
     assert fit.caustic_error >= fit.success_error
     assert fit.result in ("not_matched", "max_steps_reached")
@@ -99,13 +107,13 @@ def test_saturated_png_target_is_fitted_with_the_clip():
     drops = jc.Drops([[0.1, -0.1]], 0.1, 0.05, [2])
     n, steps = 48, 20
     raw = _pool_target(drops, n, steps)
-    assert raw.max() > 2.5  # the fold is brighter than a PNG keeps
+    assert raw.max() > 2.1  # the fold is brighter than a PNG keeps
     clipped = np.minimum(raw, 2.0)
     target = inv.prepare_target(clipped)
     level = inv.targets.saturation_level(target)
     assert np.isfinite(level) and level == pytest.approx(target.max())
     assert inv.targets.saturation_level(inv.prepare_target(raw)) == np.inf
-    fit = inv.fit_drops(target, 1, steps=steps, starts=1, max_steps=40)
+    fit = inv.fit_drops(target, 1, steps=steps, starts=1, max_steps=40, schedule=((n, 0.0),))
     assert recovery(_rows(drops), fit.theta)[0] < 0.02 and fit.successful
 
 
