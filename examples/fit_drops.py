@@ -18,7 +18,7 @@ import numpy as np
 
 import inverse as inv
 import jaxcaustics as jc
-from inverse.plot import write_summary
+from inverse.plot import write_drop_summary
 from jaxcaustics.compile_cache import enable_compile_cache
 from jaxcaustics.files import write_json
 
@@ -44,9 +44,7 @@ def main(out="out"):
         print("  " + "  ".join(f"{v:+.4f}" for v in row[:4]) + f"  {row[4]:6.1f}     (" +
               " ".join(f"{v:+.3f}" for v in rows[j, :4]) + f" {rows[j, 4]:.0f})")
     write_json(out / "fit.json", fit.to_json())
-    labels = tuple(f"{r}² map" + (f", water/{f}" if f > 1 else "") for r, _, f in fit.schedule)
-    write_summary(out / "fit.png", fit.image, fit.target, fit.history, fit.stage_ends,
-                  stage_labels=labels)
+    write_drop_summary(out / "fit.png", fit)
     print(f"wrote {out / 'target.png'}, {out / 'fit.json'}, {out / 'fit.png'}")
 
 

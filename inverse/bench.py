@@ -199,7 +199,7 @@ def run_pools(out: str, count: int, quick: bool, warm: int = 2) -> dict:
     fitted twice in this process (their second run reuses the compiled programs: warm time;
     first minus warm ≈ compile). Failure pictures go to `<out>/pool_fail_<k>.png`."""
     import inverse as inv
-    from inverse.plot import write_summary
+    from inverse.plot import write_drop_summary
 
     rows = []
     for k, (true, n, steps, source) in enumerate(pool_cases(count, quick)):
@@ -217,8 +217,7 @@ def run_pools(out: str, count: int, quick: bool, warm: int = 2) -> dict:
             again = inv.fit_drops(target, true.shape[0], steps=steps, seed=k)
             row["warm_seconds"] = again.wall_time
         if not row["success"]:
-            write_summary(os.path.join(out, f"pool_fail_{k}.png"), fit.image, fit.target,
-                          fit.history, fit.stage_ends)
+            write_drop_summary(os.path.join(out, f"pool_fail_{k}.png"), fit)
         rows.append(row)
         print(f"  pool {k}: {n}² {steps} steps {true.shape[0]} drops ({row['dents']} dents) "
               f"{source:<9} {'ok  ' if row['success'] else 'FAIL'} centre {rec['center']:.3f} "

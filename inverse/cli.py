@@ -12,6 +12,7 @@ from jaxcaustics.files import check_output_dir, write_json
 from jaxcaustics.options import check_distinct, integer, option, real
 
 MAX_SIZE = 46340  # N² cells stay below 2**31 (int32 indices)
+FREEFORM_SIZE = 128  # --freeform's grid when --size is not given (drop fits take the target's)
 
 
 def _check_json_path(path) -> Path:
@@ -81,7 +82,7 @@ def add_parser(sub) -> None:
     f.add_argument("--steps", type=integer(0), default=200,
                    help="water steps before the caustics (default 200, as simulate)")
     f.add_argument("--size", type=integer(4, MAX_SIZE), default=None,
-                   help="water grid N (default: the target image's size)")
+                   help="water grid N (default: the target image's size; --freeform: 128)")
     f.add_argument("--resolution", type=integer(4, MAX_SIZE), default=None, help="caustic map R (default N)")
     f.add_argument("--solver", default="levenberg-marquardt",
                    choices=("levenberg-marquardt", "gauss-newton", "bfgs"))
@@ -123,8 +124,10 @@ def main(args) -> int:
 
     import jaxcaustics as jc
     from inverse import fit_heightfield, load_target
-    from inverse.plot import write_summary
+    from inverse.plot import write_drop_summary, write_summary
 
+    if args.freeform and args.size is None:
+        args.size = FREEFORM_SIZE
     with option("target"):
         resolution = args.resolution if args.resolution is not None else args.size
         target = load_target(args.target, resolution)  # validates the image before any fitting
@@ -148,18 +151,10 @@ def main(args) -> int:
         print(f"wrote {out}: {message}")
     if plot is not None:
         with option("--plot"):
-            write_summary(plot, image, fit.target, fit.history, fit.stage_ends,
-                          stage_labels=_stage_labels(fit))
+            if args.freeform:
+                write_summary(plot, image, fit.target, fit.history, fit.stage_ends)
+            else:
+                write_drop_summary(plot, fit)
         print(f"wrote {plot} (fitted caustic | target | convergence)")
     return 0
 
-
-def _stage_labels(fit) -> tuple:
-    """Plot labels of a drop fit's stages (`R² map, water /f`); none for other fits."""
-    schedule = getattr(fit, "schedule", ())
-    ends = tuple(getattr(fit, "stage_ends", ()))
-    if not schedule or len(schedule) < len(ends):
-        return ()
-    stages = schedule[len(schedule) - len(ends):]
-    return tuple(f"{r}² map" + (f", water/{f}" if f > 1 else "") + (f", σ {s:g}" if s else "")
-                 for r, s, f in stages)

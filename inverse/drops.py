@@ -102,6 +102,20 @@ class DropFit:
     count_losses: tuple = ()
     stage_seconds: tuple = ()
     schedule: tuple = ()
+    stage_flat_losses: tuple = ()
+
+    def relative_history(self) -> np.ndarray:
+        """`history` divided, stage by stage, by the loss flat water has at that stage's
+        resolution and blur (≈ caustic error²): comparable across stages, 1 = no better than
+        flat water. The raw history jumps where a sharper stage begins."""
+        h = np.asarray(self.history, np.float64).copy()
+        if len(self.stage_flat_losses) != len(self.stage_ends):
+            return h
+        begin = 0
+        for end, flat in zip(self.stage_ends, self.stage_flat_losses):
+            h[begin:end + 1] /= flat if flat > 0 else 1.0
+            begin = end + 1
+        return h
 
     @property
     def fall_time(self):
@@ -137,6 +151,7 @@ class DropFit:
             "history": [float(v) for v in self.history],
             "stage_ends": list(self.stage_ends),
             "schedule": [list(s) for s in self.schedule],
+            "stage_flat_losses": list(self.stage_flat_losses),
         }
 
 
@@ -381,7 +396,7 @@ def fit_drops(
         image = np.ones_like(target)
         return _result(theta, target, image, brightness_independent, "successful", "successful",
                        success_error, [], (), 0, started, np.zeros(1), str(solver),
-                       count_losses, (), schedule)
+                       count_losses, (), schedule, ())
     if not auto:
         thetas = _init_thetas(init, target, n_drops, starts, n, steps, water, optics, bounds,
                               fit_time, rng, dtype)
@@ -391,7 +406,7 @@ def fit_drops(
 
     ticks = sum(len(zs) if k < len(schedule) - 1 else 1 for k in range(first, len(schedule)))
     bar = tqdm(total=ticks, desc="fit drops", unit="solve", disable=not progress, leave=False)
-    histories, stage_ends, stage_seconds, total_steps = [], [], [], 0
+    histories, stage_ends, stage_seconds, total_steps, flats = [], [], [], 0, []
     start_losses = np.zeros(len(zs))
     ones = np.ones(n_drops)
     try:
@@ -418,6 +433,7 @@ def fit_drops(
             h = outs[best]["history"]
             histories.append(h[np.isfinite(h)])
             stage_ends.append(sum(len(x) for x in histories) - 1)
+            flats.append(run.flat_loss(k))
             total_steps += outs[best]["steps"]
             status = outs[best]["status"]
             stage_seconds.append(time.perf_counter() - t_stage)
@@ -439,7 +455,7 @@ def fit_drops(
     return _result(theta, target, image, brightness_independent, STATUS[status], None,
                    success_error, np.concatenate(histories), tuple(stage_ends), total_steps,
                    started, start_losses, str(solver), count_losses, tuple(stage_seconds),
-                   schedule)
+                   schedule, tuple(flats))
 
 
 class _Stages:
@@ -498,7 +514,7 @@ def _caustic_error(image, target) -> float:
 
 def _result(theta, target, image, bi, solver_result, result, success_error, history,
             stage_ends, iterations, started, start_losses, solver, count_losses, stage_seconds,
-            schedule):
+            schedule, flats):
     final = float(image_loss(jnp.asarray(image), jnp.asarray(target), brightness_independent=bi))
     ssim, psnr = ssim_psnr(image, target)
     error = _caustic_error(image, target)
@@ -518,4 +534,5 @@ def _result(theta, target, image, bi, solver_result, result, success_error, hist
         target=target, start_losses=np.asarray(start_losses), solver=solver,
         solver_result=solver_result, success_error=success_error,
         count_losses=count_losses, stage_seconds=stage_seconds, schedule=tuple(schedule),
+        stage_flat_losses=tuple(float(v) for v in flats),
     )

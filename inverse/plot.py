@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def summary_figure(image, target, history, stage_ends=(), *, stage_labels=()):
+def summary_figure(image, target, history, stage_ends=(), *, stage_labels=(),
+                   ylabel: str = "loss"):
     """A matplotlib `Figure`: the fitted caustic and the target (one grey scale,
     `[0, max(target)]`), and the loss against the iteration (log scale, stage ends dashed,
     each stage shaded alternately and named by `stage_labels` when given: a stage's loss is
@@ -45,7 +46,7 @@ def summary_figure(image, target, history, stage_ends=(), *, stage_labels=()):
     if ok.any():
         ax_loss.set_yscale("log")
     ax_loss.set_xlabel("iteration")
-    ax_loss.set_ylabel("loss")
+    ax_loss.set_ylabel(ylabel)
     ax_loss.set_title("convergence", pad=14 if labels else 6)
     ax_loss.grid(True, which="both", alpha=0.3)
     ax_loss.legend(loc="upper right")
@@ -53,9 +54,18 @@ def summary_figure(image, target, history, stage_ends=(), *, stage_labels=()):
 
 
 def write_summary(path, image, target, history, stage_ends=(), *, stage_labels=(),
-                  dpi: int = 100) -> None:
+                  ylabel: str = "loss", dpi: int = 100) -> None:
     """Draw `summary_figure` and write it to `path` (PNG, PDF, SVG) atomically, verified."""
     from jaxcaustics.image import write_figure
 
     write_figure(path, summary_figure(image, target, history, stage_ends,
-                                      stage_labels=stage_labels), dpi=dpi)
+                                      stage_labels=stage_labels, ylabel=ylabel), dpi=dpi)
+
+
+def write_drop_summary(path, fit, *, dpi: int = 100) -> None:
+    """`write_summary` of an `inverse.DropFit`: the loss relative to flat water's at each
+    stage (comparable across stages), each stage named by its resolution and water."""
+    labels = tuple(f"{r}² map" + (f", water/{f}" if f > 1 else "") + (f", σ {s:g}" if s else "")
+                   for r, s, f in tuple(fit.schedule)[len(fit.schedule) - len(fit.stage_ends):])
+    write_summary(path, fit.image, fit.target, fit.relative_history(), fit.stage_ends,
+                  stage_labels=labels, ylabel="loss / flat water's (≈ caustic error²)", dpi=dpi)
