@@ -36,7 +36,7 @@ def add_drop_arguments(f) -> None:
     """The drop-fit options of `jaxcaustics fit`."""
     f.add_argument("--drops", type=drop_count, default=1,
                    help="number of droplets to fit, or 'auto' (add drops while each lowers the "
-                        "coarse loss to at most 0.6 of the loss before it)")
+                        "coarse loss by at least 5 %% of flat water's loss)")
     f.add_argument("--no-fit-time", dest="fit_time", action="store_false",
                    help="pin every drop to step 0 (by default each drop's fall step is fitted)")
     f.add_argument("--fit-time", dest="fit_time", action="store_true",

@@ -35,9 +35,11 @@ SUCCESS_ERROR = 0.1
 """A fit is `"successful"` only when its solver converged and its caustic error
 `‖a − b‖ / ‖b − 1‖` against the target is below this (10 % of the caustic's modulation)."""
 
-AUTO_FACTOR = 0.6
-"""`n_drops="auto"` adds drops while each one lowers the coarse-stage loss to at most this
-fraction of the loss before it."""
+AUTO_FACTOR = 0.05
+"""`n_drops="auto"` adds drops (ring candidates, best first) while each new one lowers the
+coarse-stage loss by at least this fraction of flat water's loss (`loss_m ≤ loss_(m−1) −
+0.05 · loss_0`): a real drop of `M` equal ones explains about `1/M` of it, a spurious one
+only what the coarse model's own error leaves."""
 
 STALL_STEPS, STALL_RTOL = 3, 0.01
 """A stage also ends, as converged, when its loss fell by less than 1 % over the last 3
@@ -52,6 +54,10 @@ COARSE_ACCEPT = 0.25
 """Starts are tried in order; once one reaches a coarse loss below this fraction of flat
 water's, the remaining starts of that stage are skipped (the coarse water's own dispersion
 leaves about 0.2 at the true drops of the default pool)."""
+
+AUTO_PATIENCE = 2
+"""`n_drops="auto"` stops after this many ring candidates in a row that do not earn their
+place (each is skipped, the next one tried)."""
 
 RESULTS = ("successful", "not_matched", "max_steps_reached", "nonfinite", "failed")
 """`DropFit.result`: `"not_matched"` means the solver converged but the caustic error is
@@ -78,7 +84,8 @@ class DropFit:
     - `image`, `target`: `(R, R)` fitted caustic (clipped like the target where the target
       was saturated) and the prepared target (mean 1).
     - `start_losses`: per start, the loss after the coarse stages (the best is kept).
-    - `count_losses`: with `n_drops="auto"`, the coarse loss with `0, 1, 2, …` drops.
+    - `count_losses`: with `n_drops="auto"`, the coarse loss with `0, 1, 2, …` accepted
+      drops, then that of the last candidate refused (if any).
     - `stage_seconds`: wall time of each stage (the first call of a shape includes compiling).
     """
 
@@ -286,7 +293,7 @@ def fit_drops(
       (default `H`) and normalised to mean 1.
     - `n_drops`: number of drops `M ≥ 0` (0: flat water, nothing to fit), or `"auto"`: add
       drops (ring candidates, best first, at most `max_drops`) while each lowers the coarse
-      loss to at most `auto_factor` (default `AUTO_FACTOR`) of the loss before it.
+      loss by at least `auto_factor` (default `AUTO_FACTOR`) times flat water's loss.
     - `steps`: water updates after the start (static).
     - `size`: water grid `N` (default the target resolution).
     - `water`: `jaxcaustics.WaterParams` (default `None`: `WaterParams()`); `optics`:
@@ -377,19 +384,29 @@ def fit_drops(
         m_pad = max(1, found.shape[0])
         base = _ring_starts(target, m_pad, 1, n, steps, water, bounds, fit_time, rng, found)[0]
         z_all = np.asarray(unconstrain(base, bounds, steps))
-        losses, z_cur, chosen = [run.flat_loss(0)], z_all, 0
-        for m in range(1, m_pad + 1):
-            mask = np.r_[np.ones(m), np.zeros(m_pad - m)]
+        losses, z_cur, active, misses, last_miss = [run.flat_loss(0)], z_all.copy(), [], 0, None
+        for j in range(m_pad):
+            trial = active + [j]
+            mask = np.zeros(m_pad)
+            mask[trial] = 1.0
             out = run(0, z_cur, mask)
-            losses.append(out["loss"])
             if verbose:
-                print(f"  auto: {m} drops, coarse loss {out['loss']:.3e}")
-            if not out["loss"] <= auto_factor * losses[-2]:
-                break
-            chosen, z_cur = m, np.concatenate([out["z"][:m], z_all[m:]])
+                print(f"  auto: candidate {j} with {len(active)} drops: coarse loss {out['loss']:.3e}")
+            if out["loss"] <= losses[-1] - auto_factor * losses[0]:
+                active, misses, last_miss = trial, 0, None
+                z_cur[trial] = out["z"][trial]
+                losses.append(out["loss"])
+            else:  # a spurious candidate (an echo, an inner ring): try the next ones
+                misses, last_miss = misses + 1, out["loss"]
+                if misses >= AUTO_PATIENCE:
+                    break
+        if last_miss is not None:
+            losses.append(last_miss)
+        chosen = len(active)
+        z_cur = z_cur[active]
         count_losses = tuple(float(v) for v in losses)
         n_drops = chosen
-        zs = [z_cur[:chosen]]
+        zs = [z_cur]
         first = 1 if len(schedule) > 1 else 0
     if n_drops == 0:
         theta = np.zeros((0, k_cols))

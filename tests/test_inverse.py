@@ -51,7 +51,8 @@ def test_recovers_two_drops_from_matched_filter_start():
     assert center_err < 0.02 and strength_err < 0.05, fit.theta
     assert fit.ssim > 0.99
     np.testing.assert_allclose(fit.image, target / target.mean(), atol=0.02)
-    assert len(fit.stage_ends) == 2 and fit.start_losses.shape == (2,)
+    # the second start runs only when the first misses (COARSE_ACCEPT)
+    assert len(fit.stage_ends) == 2 and fit.start_losses.shape in ((1,), (2,))
 
 
 def test_two_drops_from_perturbed_start():

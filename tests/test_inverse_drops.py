@@ -82,15 +82,19 @@ def test_fall_times_recovered():
     assert pinned.loss > 10 * fit.loss and not pinned.successful
 
 
+FOUR = jc.Drops([[-0.4, -0.35], [0.35, 0.3], [0.4, -0.4], [-0.35, 0.4]], 0.1, 0.04,
+                [15, 22, 10, 26])  # young rings: still inside the pool at 64²
+
+
 @pytest.mark.parametrize("count", [2, 4])
 def test_drops_auto_picks_the_count(count):
-    drops = _small_pool(count)
+    drops = _small_pool(2) if count == 2 else FOUR
     fit = inv.fit_drops(_pool_target(drops, SMALL_N, SMALL_STEPS), "auto", steps=SMALL_STEPS)
     assert fit.theta.shape[0] == count, fit.count_losses
-    losses = np.asarray(fit.count_losses)  # coarse loss with 0, 1, 2, ... drops
-    factor = inv.drops.AUTO_FACTOR
-    assert np.all(losses[1:count + 1] <= factor * losses[:count])  # each drop earned its place
-    assert losses.size == count + 1 or losses[count + 1] > factor * losses[count]
+    losses = np.asarray(fit.count_losses)  # coarse loss with 0, 1, 2, ... drops, last refused
+    gain = inv.drops.AUTO_FACTOR * losses[0]
+    assert np.all(losses[1:count + 1] <= losses[:count] - gain)  # each drop earned its place
+    assert losses.size == count + 1 or losses[count + 1] > losses[count] - gain
     assert recovery(_rows(drops), fit.theta)[0] < 0.02
 
 
@@ -104,17 +108,17 @@ def test_unreachable_target_is_not_successful():
 
 
 def test_saturated_png_target_is_fitted_with_the_clip():
-    drops = jc.Drops([[0.1, -0.1]], 0.1, 0.05, [2])
-    n, steps = 48, 20
-    raw = _pool_target(drops, n, steps)
-    assert raw.max() > 2.1  # the fold is brighter than a PNG keeps
-    clipped = np.minimum(raw, 2.0)
-    target = inv.prepare_target(clipped)
+    drops = _small_pool(2)
+    raw = _pool_target(drops, SMALL_N, SMALL_STEPS)
+    assert raw.max() > 2.5  # the folds are brighter than a PNG keeps ([0, 2])
+    target = inv.prepare_target(np.minimum(raw, 2.0))
     level = inv.targets.saturation_level(target)
     assert np.isfinite(level) and level == pytest.approx(target.max())
     assert inv.targets.saturation_level(inv.prepare_target(raw)) == np.inf
-    fit = inv.fit_drops(target, 1, steps=steps, starts=1, max_steps=40, schedule=((n, 0.0),))
-    assert recovery(_rows(drops), fit.theta)[0] < 0.02 and fit.successful
+    fit = inv.fit_drops(target, 2, steps=SMALL_STEPS)
+    assert recovery(_rows(drops), fit.theta)[0] < 0.02, fit.theta
+    assert fit.successful, (fit.result, fit.caustic_error)
+    assert fit.image.max() == pytest.approx(level, rel=0.05)  # the model clipped alike
 
 
 def test_cli_round_trip_on_a_small_pool(tmp_path):
