@@ -11,7 +11,6 @@ array arguments, and the starts of a stage run one after the other through it.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
 import jaxcaustics as jc
