@@ -391,14 +391,16 @@ def check_positive_values(name, x) -> None:
             raise ValueError(f"{name} must be > 0, got {c}")
 
 
-def _drops_at(n, drops: Drops, t, dtype):
-    """Sum of the profiles of the drops scheduled at step `t`, `(n, n)`."""
-    falls = (drops.step == t).astype(dtype)
+def _drops_at(n, when, t, center, radius, strength, dtype):
+    """Sum of the profiles of the drops scheduled at step `t` (`when == t`), `(n, n)`.
+
+    `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units)."""
+    falls = (when == t).astype(dtype)
 
     def one(c, r, s, w):
         return drop_profile(n, c, r, s * w, dtype)
 
-    return jnp.sum(jax.vmap(one)(drops.center, drops.radius, drops.strength, falls), axis=0)
+    return jnp.sum(jax.vmap(one)(center, radius, strength, falls), axis=0).astype(dtype)
 
 
 # --------------------------------------------------------------------------------------------
@@ -450,15 +452,20 @@ def _leapfrog_steps(hp, h, k, lam, boundary, count: int):
     return hp, h
 
 
-def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
-    """`steps` updates from step index `t0`, adding scheduled drops; checkpointed in blocks.
+def _advance(h, v, k, lam, boundary, steps: int, t0, when=None, field=None):
+    """`steps` updates from step index `t0`, adding scheduled fields; checkpointed in blocks.
+
+    `when` `(M,)` integer steps (or `None`: nothing is added) and `field(t)` → `(N, N)`: before
+    update `t` the field is added to the height when `any(when == t)` (the drops' profiles; the
+    tangent run passes their tangents).
 
     Runs in two-level (leapfrog) form: the carry is `(h_prev, h)` with `v = h − h_prev`
     (converted on entry and exit); a drop adds to both levels, which leaves `v` unchanged.
     Updates run in fused chunks of `_FUSE` steps (`_leapfrog_steps`); a chunk with a drop falling
     strictly inside it takes `_FUSE` single steps instead (`lax.cond`), a drop at its first step
-    is added before it. Reverse-mode memory is `O(sqrt(steps))` states: the outer scan stores one
-    state per block and each block's inner chunks are recomputed on the way back.
+    is added before it. Under plain autodiff (only the `k`, `λ` cotangents use it, see
+    `water_adjoint`) memory is `O(sqrt(steps))` states: the outer scan stores one state per block
+    and each block's inner chunks are recomputed on the way back.
     """
     if steps == 0:
         return h, v
@@ -466,15 +473,14 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     fuse = _FUSE if n >= _FUSE else 1
 
     def drop_in(c, t):
-        if drops is None:
+        if when is None:
             return c
-        hp, h = c
 
         def add(c):
-            d = _drops_at(n, drops, t, h.dtype).astype(h.dtype)
+            d = field(t).astype(c[1].dtype)
             return c[0] + d, c[1] + d
 
-        return jax.lax.cond(jnp.any(drops.step == t), add, lambda c: c, (hp, h))
+        return jax.lax.cond(jnp.any(when == t), add, lambda c: c, c)
 
     def one(c):
         return _leapfrog_steps(*c, k, lam, boundary, 1)
@@ -490,7 +496,7 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
         def fast(c):
             return _leapfrog_steps(*c, k, lam, boundary, fuse)
 
-        if drops is None:
+        if when is None:
             return fast(carry)
 
         def slow(c):
@@ -499,7 +505,7 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
                 c = single(c, t + j)
             return c
 
-        inside = jnp.any((drops.step > t) & (drops.step < t + fuse))
+        inside = jnp.any((when > t) & (when < t + fuse))
         return jax.lax.cond(inside, slow, fast, carry)
 
     def run(carry, ts):
@@ -526,23 +532,36 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, drops: Drops | None):
     return h, h - hp
 
 
-def _simulate(state, params, drops, start, steps: int, save_every: int | None):
-    k, lam = _coefficients(params, state.height.dtype)
-    h, v = state.height, state.velocity
+def _evolve(h, v, k, lam, boundary, steps: int, save_every: int | None, start, when, field):
+    """The time loop of `simulate` on arrays: `(h, v)` after `steps` updates from step index
+    `start`, with `(steps // save_every, N, N)` frames appended when `save_every` is set.
+
+    `when`, `field`: as `_advance`. Linear in `(h, v, field)` for fixed `k`, `λ`."""
     if save_every is None:
-        h, v = _advance(h, v, k, lam, params.boundary, steps, start, drops)
-        return WaterState(h, v)
+        return _advance(h, v, k, lam, boundary, steps, start, when, field)
 
     def frame(carry, t0):
-        carry = _advance(*carry, k, lam, params.boundary, save_every, t0, drops)
+        carry = _advance(*carry, k, lam, boundary, save_every, t0, when, field)
         return carry, carry[0]
 
     n_frames = steps // save_every
     t0s = start + jnp.arange(n_frames, dtype=jnp.int32) * save_every
     (h, v), frames = jax.lax.scan(frame, (h, v), t0s)
     rest = steps - n_frames * save_every
-    h, v = _advance(h, v, k, lam, params.boundary, rest, start + n_frames * save_every, drops)
-    return WaterState(h, v), frames
+    h, v = _advance(h, v, k, lam, boundary, rest, start + n_frames * save_every, when, field)
+    return h, v, frames
+
+
+def _simulate(state, params, drops, start, steps: int, save_every: int | None):
+    from . import water_adjoint  # the gradient rules (imports this module)
+
+    k, lam = _coefficients(params, state.height.dtype)
+    arrays = None if drops is None else (drops.center, drops.radius, drops.strength, drops.step)
+    out = water_adjoint.evolve(params.boundary, steps, save_every, state.height, state.velocity,
+                               k, lam, arrays, start)
+    if save_every is None:
+        return WaterState(*out)
+    return WaterState(out[0], out[1]), out[2]
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("steps", "save_every"))
