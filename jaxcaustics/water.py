@@ -26,6 +26,7 @@ velocity moves the mean height linearly, as it physically should.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal
 
@@ -508,26 +509,28 @@ def _advance(h, v, k, lam, boundary, steps: int, t0, when=None, field=None):
         inside = jnp.any((when > t) & (when < t + fuse))
         return jax.lax.cond(inside, slow, fast, carry)
 
-    def run(carry, ts):
-        return jax.lax.scan(lambda c, t: (chunk(c, t), None), carry, ts)[0]
+    # Step indices are carried (not scanned over as arrays): nothing here grows with `steps`.
+    def run(carry, t, count):
+        def body(ct, _):
+            return (chunk(ct[0], ct[1]), ct[1] + fuse), None
 
-    carry = (h - v, h)
+        return jax.lax.scan(body, (carry, t), None, length=count)[0]
+
+    carry, t = (h - v, h), jnp.asarray(t0, jnp.int32)
     chunks, rest = divmod(steps, fuse)
     if chunks:
         block = max(1, int(math.isqrt(chunks)))
         n_blocks, tail = divmod(chunks, block)
-        starts = t0 + fuse * jnp.arange(chunks, dtype=jnp.int32)
-        block_fn = jax.checkpoint(run)
-        carry = jax.lax.scan(
-            lambda c, ts: (block_fn(c, ts), None),
-            carry,
-            starts[: n_blocks * block].reshape(n_blocks, block),
-        )[0]
+        block_fn = jax.checkpoint(functools.partial(run, count=block))
+        carry, t = jax.lax.scan(lambda ct, _: (block_fn(*ct), None), (carry, t), None,
+                                length=n_blocks)[0]
         if tail:
-            carry = run(carry, starts[n_blocks * block :])
+            carry, t = run(carry, t, tail)
     if rest:
-        ts = t0 + chunks * fuse + jnp.arange(rest, dtype=jnp.int32)
-        carry = jax.lax.scan(lambda c, t: (single(c, t), None), carry, ts)[0]
+        def body(ct, _):
+            return (single(ct[0], ct[1]), ct[1] + 1), None
+
+        carry = jax.lax.scan(body, (carry, t), None, length=rest)[0][0]
     hp, h = carry
     return h, h - hp
 

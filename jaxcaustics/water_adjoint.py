@@ -221,13 +221,18 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
         return jax.lax.cond(inside, slow, fast, c)
 
     chunks, rest = divmod(steps, fuse)
-    c = (qp, q, acc)
+    c, t = (qp, q, acc), jnp.asarray(t_top, jnp.int32)
+    # Step indices are carried, not scanned over as arrays: nothing grows with `steps`.
     if chunks:
-        tops = t_top - fuse * jnp.arange(chunks, dtype=jnp.int32)
-        c = jax.lax.scan(lambda c, t: (chunk(c, t), None), c, tops)[0]
+        def body(ct, _):
+            return (chunk(ct[0], ct[1]), ct[1] - fuse), None
+
+        c, t = jax.lax.scan(body, (c, t), None, length=chunks)[0]
     if rest:
-        ts = t_top - chunks * fuse - 1 - jnp.arange(rest, dtype=jnp.int32)
-        c = jax.lax.scan(lambda c, t: (single(c, t), None), c, ts)[0]
+        def body1(ct, _):
+            return (single(ct[0], ct[1] - 1), ct[1] - 1), None
+
+        c = jax.lax.scan(body1, (c, t), None, length=rest)[0][0]
     return c
 
 
