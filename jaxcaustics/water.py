@@ -613,8 +613,13 @@ def simulate(
     **Returns:** the final `WaterState`; with `save_every`, `(state, frames)` where `frames` is
     `(steps // k, N, N)`: the heights after updates `k, 2k, …`.
 
-    Gradients (reverse mode) store `O(sqrt(steps))` states (block checkpointing): 10 000 steps
-    at 256² need ~100 MB.
+    Differentiable in `state`, the drops' centres, radii and strengths (`jaxcaustics.
+    water_adjoint`): reverse mode runs the adjoint scheme backwards through the same fused
+    kernel (about one forward run, memory independent of `steps`), forward mode the tangent
+    scheme. Cotangents of `params` (`k`, `λ`) need the forward trajectory and take block-
+    checkpointed autodiff instead (`O(sqrt(steps))` stored states: ~100 MB for 10 000 steps at
+    256²), only when `params` is differentiated. `drops.step` is an integer (not
+    differentiable).
     """
     check_state(state)
     params = _check_params(params)

@@ -1,5 +1,6 @@
-"""`jaxcaustics bench water`: throughput of `simulate` against in-place numpy, gradient cost, and
-reverse-mode memory.
+"""`jaxcaustics bench water`: throughput of `simulate` against in-place numpy, gradient cost
+(the adjoint gradient beside plain checkpointed autodiff of the same loop), and reverse-mode
+memory against the number of steps.
 
 Units: throughput in cell-updates per second (one cell, one step of the `v, h` update); times
 in seconds; memory in bytes (MiB in the table). The numpy baseline runs the same float32 update
@@ -23,8 +24,43 @@ from jaxcaustics.files import write_json
 SIZES, QUICK_SIZES = (128, 256, 512, 1024), (64, 128)
 CELL_UPDATES_PER_CALL = 20_000_000  # steps per call ≈ this / N² (at least MIN_STEPS)
 MIN_STEPS = 48  # amortises dispatch and the scan set-up at large N
-MEMORY_N, MEMORY_STEPS, MEMORY_TARGET = 256, 10_000, 2 * 1024**3
+MEMORY_N, MEMORY_STEPS, MEMORY_TARGET = 256, (10_000, 100_000), 2 * 1024**3
+QUICK_MEMORY_STEPS = (1_000, 10_000)
 BYTES_PER_CELL_UPDATE = 16  # float32: read h, v and write h, v once (the bandwidth floor)
+FLOPS_PER_CELL_UPDATE = 10  # the two-level update as written: 4 adds, 3 muls, 3 add/subs
+PEAK_GHZ, PEAK_FLOPS_PER_CYCLE = 2.6, 64  # per core: 2 AVX-512 FMA units × 16 float32 × 2
+GRADIENTS = ("adjoint", "autodiff")
+"""`adjoint`: `jax.grad` through `simulate` (the adjoint scheme); `autodiff`: plain
+block-checkpointed autodiff of the same time loop (what `simulate` did before, and still does
+for the cotangents of `k`, `λ`)."""
+
+
+def arithmetic_peak() -> float:
+    """The machine's float32 arithmetic peak, FLOP/s: cores × clock × FMA width (an upper bound:
+    the update's adds and muls are not all FMAs)."""
+    return (os.cpu_count() or 1) * PEAK_GHZ * 1e9 * PEAK_FLOPS_PER_CYCLE
+
+
+def _loss_fn(method, state, params, steps):
+    """`h ↦ Σ h_final²` through `simulate` (`adjoint`) or plain autodiff (`autodiff`)."""
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+    from jaxcaustics import water_adjoint
+
+    v = state.velocity
+    if method == "adjoint":
+        def loss(h):
+            return jnp.sum(jc.simulate(jc.WaterState(h, v), params, steps).height ** 2)
+    else:
+        k = params.coupling.astype(v.dtype)
+        lam = params.attenuation.astype(v.dtype)
+
+        def loss(h):
+            out = water_adjoint._plain(params.boundary, steps, None, h, v, k, lam, None,
+                                       jnp.zeros((), jnp.int32))
+            return jnp.sum(out[0] ** 2)
+    return loss
 
 
 def numpy_simulate(h, v, k, lam, steps, lap=None):
@@ -86,24 +122,27 @@ def bench_size(n, repeats):
     err = float(np.max(np.abs(np.asarray(out.height) - hn)))
     assert err < 1e-4, f"numpy baseline disagrees with simulate at N={n}: {err}"
 
-    def loss(h):
-        return jnp.sum(jc.simulate(jc.WaterState(h, state.velocity), params, steps).height ** 2)
-
-    grad = jax.jit(jax.grad(loss))
-    t = time.perf_counter()
-    grad(state.height).block_until_ready()
-    grad_first = time.perf_counter() - t
+    grads, grad_first = {}, {}
+    for method in GRADIENTS:
+        grads[method] = jax.jit(jax.grad(_loss_fn(method, state, params, steps)))
+        t = time.perf_counter()
+        grads[method](state.height).block_until_ready()
+        grad_first[method] = time.perf_counter() - t
+    g_adj, g_ad = (np.asarray(grads[m](state.height)) for m in GRADIENTS)
+    grad_diff = float(np.max(np.abs(g_adj - g_ad)) / np.max(np.abs(g_ad)))
 
     hb, vb, lap = h0.copy(), v0.copy(), np.empty_like(h0)
     fns = {
         "ours": lambda: jc.simulate(state, params, steps).height.block_until_ready(),
         "numpy": lambda: numpy_simulate(hb, vb, k, lam, steps, lap),
-        "grad": lambda: grad(state.height).block_until_ready(),
+        "grad": lambda: grads["adjoint"](state.height).block_until_ready(),
+        "grad_autodiff": lambda: grads["autodiff"](state.height).block_until_ready(),
     }
     times = _median_times(fns, repeats)
     med = {name: float(np.median(ts)) for name, ts in times.items()}
     ratio = float(np.median(np.array(times["numpy"]) / np.array(times["ours"])))
     grad_x = float(np.median(np.array(times["grad"]) / np.array(times["ours"])))
+    grad_ad_x = float(np.median(np.array(times["grad_autodiff"]) / np.array(times["ours"])))
     cells = n * n * steps
     return {
         "n": n,
@@ -114,17 +153,24 @@ def bench_size(n, repeats):
         "ours_s_per_call": med["ours"],
         "numpy_s_per_call": med["numpy"],
         "compile_s": max(0.0, first - med["ours"]),
-        "grad_compile_s": max(0.0, grad_first - med["grad"]),
+        "grad_compile_s": max(0.0, grad_first["adjoint"] - med["grad"]),
         "grad_s_per_call": med["grad"],
         "grad_over_forward": grad_x,
+        "grad_autodiff_compile_s": max(0.0, grad_first["autodiff"] - med["grad_autodiff"]),
+        "grad_autodiff_s_per_call": med["grad_autodiff"],
+        "grad_autodiff_over_forward": grad_ad_x,
+        "grad_adjoint_vs_autodiff_max_rel_diff": grad_diff,
         "effective_bandwidth_GBps": cells * BYTES_PER_CELL_UPDATE / med["ours"] / 1e9,
+        "fraction_of_arithmetic_peak": cells * FLOPS_PER_CELL_UPDATE / med["ours"]
+        / arithmetic_peak(),
         "max_abs_diff_vs_numpy": err,
     }
 
 
-def _memory_probe() -> None:
-    """(Run in a fresh process.) Reverse mode through `MEMORY_STEPS` at `MEMORY_N`², float32:
-    prints JSON with the peak RSS (bytes), XLA's compiled temp size and the run time."""
+def _memory_probe(method: str, steps: int) -> None:
+    """(Run in a fresh process.) Reverse mode (`method` in `GRADIENTS`) through `steps` updates
+    at `MEMORY_N`², float32: prints JSON with the peak RSS (bytes), XLA's compiled temp size
+    and the gradient's run time (compile apart)."""
     import resource
 
     import jax
@@ -132,21 +178,18 @@ def _memory_probe() -> None:
 
     import jaxcaustics as jc
 
-    n, steps = MEMORY_N, MEMORY_STEPS
+    n = MEMORY_N
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     params = jc.WaterParams()
     h = 0.1 * jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    v = jnp.zeros_like(h)
-
-    def loss(h):
-        return jnp.sum(jc.simulate(jc.WaterState(h, v), params, steps).height ** 2)
-
-    compiled = jax.jit(jax.grad(loss)).lower(h).compile()
+    state = jc.WaterState(h, jnp.zeros_like(h))
+    compiled = jax.jit(jax.grad(_loss_fn(method, state, params, steps))).lower(h).compile()
     mem = compiled.memory_analysis()
     t = time.perf_counter()
     g = compiled(h).block_until_ready()
     elapsed = time.perf_counter() - t
     print(json.dumps({
+        "method": method,
         "n": n,
         "steps": steps,
         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
@@ -157,13 +200,15 @@ def _memory_probe() -> None:
     }))
 
 
-def bench_memory():
+def bench_memory(method: str, steps: int):
     """Run `_memory_probe` in a subprocess (its own peak RSS); returns its JSON plus the target."""
-    code = "from jaxcaustics.benchmarks.water import _memory_probe; _memory_probe()"
+    code = ("from jaxcaustics.benchmarks.water import _memory_probe; "
+            f"_memory_probe({method!r}, {int(steps)})")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=900)
+                          timeout=1800)
     if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+        return {"method": method, "steps": steps,
+                "error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     result["target_bytes"] = MEMORY_TARGET
     result["within_target"] = result["peak_rss_bytes"] <= MEMORY_TARGET
@@ -177,9 +222,11 @@ def main(args) -> int:
     quick = bool(args.quick)
     sizes, repeats = (QUICK_SIZES, 3) if quick else (SIZES, 7)
     print(f"water bench ({'quick' if quick else 'full'}): float32, reflecting edges, "
-          f"{jax.devices()[0].device_kind} ({os.cpu_count()} cores)")
+          f"{jax.devices()[0].device_kind} ({os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.1f}); gradients: adjoint (simulate) and checkpointed autodiff")
     header = (f"{'N':>5} {'steps':>6} {'ours Mcell/s':>13} {'numpy Mcell/s':>14} {'ratio':>6} "
-              f"{'compile s':>9} {'grad ×fwd':>9} {'GB/s eff':>8}")
+              f"{'compile s':>9} {'adj ×fwd':>8} {'autodiff ×fwd':>13} {'GB/s eff':>8} "
+              f"{'% peak':>6}")
     print(header)
     rows = []
     for n in sizes:
@@ -187,20 +234,29 @@ def main(args) -> int:
         rows.append(r)
         print(f"{n:>5} {r['steps_per_call']:>6} {r['ours_cell_updates_per_s'] / 1e6:>13.0f} "
               f"{r['numpy_cell_updates_per_s'] / 1e6:>14.0f} {r['ratio_ours_over_numpy']:>6.2f} "
-              f"{r['compile_s']:>9.2f} {r['grad_over_forward']:>9.2f} "
-              f"{r['effective_bandwidth_GBps']:>8.1f}", flush=True)
+              f"{r['compile_s']:>9.2f} {r['grad_over_forward']:>8.2f} "
+              f"{r['grad_autodiff_over_forward']:>13.2f} "
+              f"{r['effective_bandwidth_GBps']:>8.1f} "
+              f"{100 * r['fraction_of_arithmetic_peak']:>6.1f}", flush=True)
     result = {"quick": quick, "dtype": "float32", "boundary": "reflect", "repeats": repeats,
+              "load_average_1min": os.getloadavg()[0],
+              "arithmetic_peak_flops": arithmetic_peak(),
+              "flops_per_cell_update": FLOPS_PER_CELL_UPDATE,
               "rows": rows, "target_ratio": 2.0}
-    if not quick:
-        m = bench_memory()
-        result["memory"] = m
-        if "error" in m:
-            print(f"reverse-mode memory probe failed: {m['error']}")
-        else:
-            print(f"reverse mode, {m['steps']} steps at {m['n']}²: peak RSS "
-                  f"{m['peak_rss_bytes'] / 2**20:.0f} MiB (XLA temp "
-                  f"{(m['xla_temp_bytes'] or 0) / 2**20:.0f} MiB), target 2048 MiB: "
-                  f"{'ok' if m['within_target'] else 'OVER'}; {m['grad_s']:.1f} s")
+    memory = []
+    for steps in (QUICK_MEMORY_STEPS if quick else MEMORY_STEPS):
+        for method in GRADIENTS:
+            m = bench_memory(method, steps)
+            memory.append(m)
+            if "error" in m:
+                print(f"reverse-mode memory probe ({method}, {steps} steps) failed: {m['error']}")
+            else:
+                print(f"reverse mode ({method:>8}), {m['steps']:>6} steps at {m['n']}²: peak RSS "
+                      f"{m['peak_rss_bytes'] / 2**20:.0f} MiB (XLA temp "
+                      f"{(m['xla_temp_bytes'] or 0) / 2**20:.1f} MiB), target 2048 MiB: "
+                      f"{'ok' if m['within_target'] else 'OVER'}; {m['grad_s']:.1f} s",
+                      flush=True)
+    result["memory"] = memory
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "water.json")
     write_json(path, result)
