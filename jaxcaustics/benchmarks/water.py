@@ -15,6 +15,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -185,9 +186,23 @@ def _memory_probe(method: str, steps: int) -> None:
     state = jc.WaterState(h, jnp.zeros_like(h))
     compiled = jax.jit(jax.grad(_loss_fn(method, state, params, steps))).lower(h).compile()
     mem = compiled.memory_analysis()
+    # The process's peak RSS is set by imports and compilation; what the run itself holds
+    # (a stored trajectory) shows as the growth of the current RSS while it runs, sampled.
+    rss_start = _current_rss()
+    peak, done = [rss_start], threading.Event()
+
+    def sample():
+        while not done.wait(0.002):
+            peak[0] = max(peak[0], _current_rss())
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     t = time.perf_counter()
     g = compiled(h).block_until_ready()
     elapsed = time.perf_counter() - t
+    done.set()
+    sampler.join()
+    peak[0] = max(peak[0], _current_rss())
     print(json.dumps({
         "method": method,
         "n": n,
@@ -195,9 +210,19 @@ def _memory_probe(method: str, steps: int) -> None:
         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "rss_before_jax_work_bytes": rss_before,
         "xla_temp_bytes": getattr(mem, "temp_size_in_bytes", None),
+        "rss_growth_during_run_bytes": peak[0] - rss_start,
         "grad_s": elapsed,
         "grad_finite": bool(jnp.all(jnp.isfinite(g))),
     }))
+
+
+def _current_rss() -> int:
+    """Resident set size of this process now, bytes (Linux `/proc/self/statm`; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
 
 
 def bench_memory(method: str, steps: int):
@@ -252,7 +277,8 @@ def main(args) -> int:
                 print(f"reverse-mode memory probe ({method}, {steps} steps) failed: {m['error']}")
             else:
                 print(f"reverse mode ({method:>8}), {m['steps']:>6} steps at {m['n']}²: peak RSS "
-                      f"{m['peak_rss_bytes'] / 2**20:.0f} MiB (XLA temp "
+                      f"{m['peak_rss_bytes'] / 2**20:.0f} MiB, growth while running "
+                      f"{m['rss_growth_during_run_bytes'] / 2**20:.1f} MiB (XLA temp "
                       f"{(m['xla_temp_bytes'] or 0) / 2**20:.1f} MiB), target 2048 MiB: "
                       f"{'ok' if m['within_target'] else 'OVER'}; {m['grad_s']:.1f} s",
                       flush=True)
