@@ -168,6 +168,55 @@ def bench_size(n, repeats):
     }
 
 
+E2E_N, E2E_STEPS, E2E_RESOLUTION = 128, 60, 128
+
+
+def bench_end_to_end(repeats):
+    """Drops `θ` (3 × (x, z, r, s)) → `E2E_STEPS` updates of `E2E_N`² water → floor caustics
+    `E2E_RESOLUTION`² → squared error: gradient (in `θ`) / forward, with the adjoint water
+    gradient and with plain checkpointed autodiff of the same water loop (the caustics part is
+    the same in both)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+    from jaxcaustics import water_adjoint
+
+    n, steps, res = E2E_N, E2E_STEPS, E2E_RESOLUTION
+    theta = jnp.asarray([[-0.35, -0.2, 0.1, 0.04], [0.3, 0.25, 0.08, 0.03],
+                         [0.05, -0.45, 0.12, 0.05]], jnp.float32)
+    zero, when = jnp.zeros((n, n), jnp.float32), jnp.zeros((3,), jnp.int32)
+    target = jnp.ones((res, res), jnp.float32)
+
+    def heights(theta):
+        drops = jc.Drops(theta[:, :2], theta[:, 2], theta[:, 3], when)
+        return jc.simulate(jc.rest_state(n), jc.WaterParams(), steps, drops=drops).height
+
+    def heights_autodiff(theta):
+        drops = (theta[:, :2], theta[:, 2], theta[:, 3], when)
+        return water_adjoint._plain("reflect", steps, None, zero, zero, jnp.float32(0.5),
+                                    jnp.float32(0.995), drops, jnp.zeros((), jnp.int32))[0]
+
+    def loss(theta, water=heights):
+        return jnp.sum((jc.floor_caustics(water(theta), resolution=res) - target) ** 2)
+
+    fns = {"forward": jax.jit(loss), "adjoint": jax.jit(jax.grad(loss)),
+           "autodiff": jax.jit(jax.grad(lambda t: loss(t, heights_autodiff)))}
+    for f in fns.values():
+        jax.block_until_ready(f(theta))
+    a, b = (np.asarray(fns[k](theta)) for k in ("adjoint", "autodiff"))
+    times = _median_times({k: (lambda f=f: jax.block_until_ready(f(theta)))
+                           for k, f in fns.items()}, repeats)
+    t = {k: np.array(v) for k, v in times.items()}
+    return {
+        "n": n, "steps": steps, "resolution": res,
+        "forward_s": float(np.median(t["forward"])),
+        "grad_over_forward": float(np.median(t["adjoint"] / t["forward"])),
+        "grad_autodiff_over_forward": float(np.median(t["autodiff"] / t["forward"])),
+        "grad_adjoint_vs_autodiff_max_rel_diff": float(np.max(np.abs(a - b)) / np.max(np.abs(b))),
+    }
+
+
 def _memory_probe(method: str, steps: int) -> None:
     """(Run in a fresh process.) Reverse mode (`method` in `GRADIENTS`) through `steps` updates
     at `MEMORY_N`², float32: prints JSON with the peak RSS (bytes), XLA's compiled temp size
@@ -268,6 +317,12 @@ def main(args) -> int:
               "arithmetic_peak_flops": arithmetic_peak(),
               "flops_per_cell_update": FLOPS_PER_CELL_UPDATE,
               "rows": rows, "target_ratio": 2.0}
+    e2e = bench_end_to_end(repeats if quick else 15)
+    result["end_to_end"] = e2e
+    print(f"end to end (drops → {e2e['steps']} steps at {e2e['n']}² → caustics "
+          f"{e2e['resolution']}²): forward {1e3 * e2e['forward_s']:.1f} ms, gradient "
+          f"{e2e['grad_over_forward']:.2f}× (checkpointed autodiff water: "
+          f"{e2e['grad_autodiff_over_forward']:.2f}×)", flush=True)
     memory = []
     for steps in (QUICK_MEMORY_STEPS if quick else MEMORY_STEPS):
         for method in GRADIENTS:
