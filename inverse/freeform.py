@@ -1,10 +1,23 @@
 """`fit_heightfield`: optimise the water heights themselves to throw a target caustic.
 
-The Mitsuba 3 caustic-design tutorial's problem on our water: heights `h = b · tanh(u)`
-(bounded by `b`, world units) on a coarse-to-fine schedule of grids (each stage's result is
-upsampled bilinearly to start the next), Adam on `u` in one `lax.scan` per stage, loss the
-brightness-independent `mean((img/mean(img) − ref/mean(ref))²)` plus `smoothness ·
-mean(|∇h|²)` (slopes, dimensionless).
+The Mitsuba 3 caustic-design tutorial's problem on our water, with what makes it work on
+photographs:
+
+- a coarse-to-fine schedule of map sizes (each stage's result is upsampled to start the
+  next), the heights on a grid `supersample` times finer than each stage's map;
+- `method="smooth"` (default): Large Steps' parameterisation `h = b·tanh((I + λL)⁻¹u / b)`
+  (an exact DCT solve, `inverse.smooth`) with its max-normalised Adam; `method="adam"`: the
+  tutorial's `h = b·tanh(u)` with per-entry Adam;
+- `init="transport"` (default): start from the Poisson transport heights
+  (`inverse.transport`), then refine by gradient;
+- the loss: the brightness-independent `mean((img/mean(img) − ref/mean(ref))²)` summed over
+  `levels` scales (`inverse.losses.multiscale_loss`), plus `smoothness · mean(|∇h|²)` and a
+  penalty on slopes above `slope_bound` (slopes dimensionless);
+- `water_steps > 0`: the design is the initial heights of a run (water at rest velocity) and
+  the caustic is that of the surface after `water_steps` updates, so the water can make it.
+
+Each stage runs its Adam steps as chunks of one `lax.scan` (one compile per stage), so
+progress can be shown between chunks.
 """
 
 from __future__ import annotations
@@ -20,29 +33,41 @@ import numpy as np
 
 from jaxcaustics._checks import (
     check_bool,
+    check_choice,
     check_callable,
     check_grid_size,
     check_int,
     check_scalar,
 )
 
-from .losses import loss as image_loss, ssim_psnr
-from .model import caustics
+import jaxcaustics as jc
+from jaxcaustics.water import _check_params
+
+from . import _design as core
 from .config import Optics
+from .losses import loss as image_loss, ssim_psnr
 from .targets import load_target, prepare_target, resample
+from .transport import transport_heights
+
+INITS = ("transport", "flat")
 
 
 @dataclasses.dataclass(frozen=True)
 class HeightfieldFit:
     """The result of `fit_heightfield`.
 
-    - `height`: `(N, N)` fitted water heights, world units (`|h| < height_bound`).
+    - `height`: `(N, N)` water heights that throw the caustic, world units (with
+      `water_steps`, the surface after the run; otherwise `|h| < height_bound`).
+    - `initial_height`: `(N, N)` the run's initial heights with `water_steps > 0`, else `None`.
     - `image`, `target`: `(R, R)` fitted caustic and the prepared target (mean 1).
     - `loss`: final image loss (without the smoothness term); `history`: total loss per
       iteration, all stages; `stage_ends`: index of each stage's last entry.
     - `ssim`, `psnr`: fit vs target; `iterations`; `wall_time` (s); `seconds_per_iteration`
       per stage (compile excluded: each stage is timed on a second, warm call when
       `time_stages`, else it includes the compile).
+    - `max_slope`: the largest slope `|∇h|` of `height` (dimensionless, forward
+      differences): what the design asks of the water; `max_height`: `max |h|` (world units).
+    - `method`, `init`: the choices made.
     """
 
     height: np.ndarray
@@ -56,107 +81,96 @@ class HeightfieldFit:
     iterations: int
     wall_time: float
     seconds_per_iteration: tuple
-
-
-class _Config(eqx.Module):
-    resolution: int = eqx.field(static=True)
-    iterations: int = eqx.field(static=True)
-
-
-def _slopes2(h):
-    n = h.shape[0]
-    dx = 2.0 / n
-    return (jnp.mean(jnp.diff(h, axis=0) ** 2) + jnp.mean(jnp.diff(h, axis=1) ** 2)) / dx**2
-
-
-@eqx.filter_jit
-def _adam_stage(u, target, optics, hyper, config: _Config):
-    """`iterations` Adam steps on `u` `(N, N)`: `(u, losses (iterations,))`.
-
-    `hyper = (learning_rate, smoothness, height_bound)` are arrays (no recompiles when they
-    change).
-    """
-    lr, smooth, bound = hyper
-    b1, b2, eps = 0.9, 0.999, 1e-8
-
-    def total(u):
-        h = bound * jnp.tanh(u)
-        img = caustics(h, optics, config.resolution)
-        return image_loss(img, target) + smooth * _slopes2(h)
-
-    grad = jax.value_and_grad(total)
-
-    def step(carry, t):
-        u, m, v = carry
-        f, g = grad(u)
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        mh = m / (1 - b1 ** (t + 1))
-        vh = v / (1 - b2 ** (t + 1))
-        u = u - lr * mh / (jnp.sqrt(vh) + eps)
-        return (u, m, v), f
-
-    z = jnp.zeros_like(u)
-    (u, _, _), losses = jax.lax.scan(step, (u, z, z), jnp.arange(config.iterations, dtype=u.dtype))
-    return u, losses
+    max_slope: float = float("nan")
+    max_height: float = float("nan")
+    initial_height: np.ndarray | None = None
+    method: str = "smooth"
+    init: str = "transport"
 
 
 def default_sizes(resolution: int) -> tuple:
-    """Grid sizes of the coarse-to-fine schedule: `R/4, R/2, R` (those ≥ 16)."""
+    """Map sizes of the coarse-to-fine schedule: `R/4, R/2, R` (those ≥ 16)."""
     return tuple(s for s in (resolution // 4, resolution // 2) if s >= 16) + (resolution,)
 
 
-def fit_heightfield(
-    target,
+def max_slope(h) -> float:
+    """The largest `|∇h|` of `(N, N)` heights over the pool (`dx = 2/N`), dimensionless."""
+    h = np.asarray(h, np.float64)
+    gz, gx = np.gradient(h, 2.0 / h.shape[-1], axis=(-2, -1))
+    return float(np.sqrt(gz**2 + gx**2).max())
+
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    """A checked fit configuration (the same for every target of a batch)."""
+
+    resolution: int
+    sizes: tuple
+    grids: tuple
+    iterations: tuple
+    learning_rates: tuple
+    method: str
+    init: object
+    levels: int
+    smoothing: float
+    smoothness: float
+    height_bound: float
+    slope_bound: float
+    slope_weight: float
+    water_steps: int
+    water: object
+    optics: Optics
+    seed: int
+    dtype: object
+
+
+def _per_stage(name, value, count, check):
+    values = (value,) * count if np.ndim(value) == 0 else tuple(value)
+    if len(values) != count:
+        raise ValueError(f"{name} must be a number or one per stage ({count}), got {value!r}")
+    return tuple(check(v) for v in values)
+
+
+def make_plan(
+    resolution: int,
     *,
-    resolution: int | None = None,
     sizes=None,
-    iterations=200,
-    optics: Optics | None = None,
-    height_bound: float = 0.3,
-    smoothness: float = 1e-4,
+    iterations=None,
+    optics=None,
+    height_bound=0.3,
+    smoothness=None,
     learning_rate=None,
-    init=None,
-    seed: int = 0,
-    callback: Callable[[dict], None] | None = None,
-    verbose: bool = False,
-    time_stages: bool = False,
+    method="smooth",
+    init="transport",
+    supersample=1,
+    levels=None,
+    smoothing=None,
+    slope_bound=None,
+    slope_weight=10.0,
+    water_steps=0,
+    water=None,
+    seed=0,
     dtype=None,
-) -> HeightfieldFit:
-    """Fit water heights whose floor caustics reproduce `target` (for example a logo).
-
-    **Arguments:**
-
-    - `target`: image array `(H, H)`/`(H, H, C)` (non-negative) or a path; resampled to
-      `resolution` (default `H`) and normalised to mean 1.
-    - `sizes`: the water grids of the coarse-to-fine stages, ending at `resolution` (default
-      `default_sizes`); each stage maps at its own grid size.
-    - `iterations`: Adam steps per stage (an int, or one per stage; default 0.05 on the coarsest grid, down geometrically to 0.005).
-    - `optics`: `inverse.Optics` (default `None`: `Optics()`); `height_bound`: `|h| < b`,
-      world units, finite and > 0 (an array leaf of the compiled stage: no recompiles).
-    - `smoothness`: weight of `mean(|∇h|²)`; `learning_rate`: Adam's step on `u` (a float, or
-      one per stage; default 0.05 on the coarsest grid, down geometrically to 0.005).
-    - `init`: optional `(n, n)` starting heights (world units, `|h| < b`); default flat water
-      plus `1e-4`-high noise (`seed`): the box-footprint caustics have zero gradient at
-      exactly flat water.
-    - `callback(dict)` / `verbose`: progress after each stage.
-    - `time_stages`: run each stage twice and time the warm run (for benchmarks).
-
-    **Returns:** a `HeightfieldFit`.
-    """
-    started = time.perf_counter()
-    check_callable("callback", callback)
-    verbose = check_bool("verbose", verbose)
-    time_stages = check_bool("time_stages", time_stages)
+) -> _Plan:
+    """Check every fit option (before any work) and fill in the method's defaults."""
+    method = check_choice("method", method, core.METHODS)
     seed = check_int("seed", seed, minimum=0)
     height_bound = float(check_scalar("height_bound", height_bound, gt=0))
-    smoothness = float(check_scalar("smoothness", smoothness, ge=0))
+    smooth_default = 0.0 if method == "smooth" else 1e-4
+    smoothness = float(check_scalar("smoothness", smooth_default if smoothness is None else smoothness, ge=0))
+    supersample = check_int("supersample", supersample, minimum=1, maximum=8)
+    levels = check_int("levels", (3 if method == "smooth" else 1) if levels is None else levels,
+                       minimum=1, maximum=8)
+    smoothing = float(check_scalar("smoothing", 4.0 if smoothing is None else smoothing, ge=0))
+    slope_bound = float("inf") if slope_bound is None else float(check_scalar("slope_bound", slope_bound, gt=0))
+    slope_weight = float(check_scalar("slope_weight", slope_weight, ge=0))
+    water_steps = check_int("water_steps", water_steps, minimum=0)
+    water = _check_params(water, "water") if water_steps else None
     optics = Optics() if optics is None else optics
-    if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
-        target = load_target(target, resolution)
-    else:
-        target = prepare_target(target, resolution)
-    r = target.shape[0]
+    if not isinstance(optics, Optics):
+        raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
+    r = resolution
     if sizes is None:
         sizes = default_sizes(r)
     else:
@@ -165,66 +179,244 @@ def fit_heightfield(
         sizes = tuple(check_grid_size(f"sizes[{k}]", s, minimum=4) for k, s in enumerate(sizes))
     if not sizes or sizes[-1] != r:
         raise ValueError(f"sizes must be grid sizes >= 4 ending at the resolution {r}, got {sizes}")
+    if iterations is None:
+        iterations = 200 if method == "adam" else 150
     its = (iterations,) * len(sizes) if np.ndim(iterations) == 0 else tuple(iterations)
     if len(its) != len(sizes):
         raise ValueError(f"iterations must be an integer >= 1 or one per stage ({len(sizes)}), "
                          f"got {iterations!r}")
     its = tuple(check_int("iterations", i, minimum=1) for i in its)
-    if learning_rate is None:  # 0.05 on the coarsest grid down to 0.005 on the finest
-        learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
-    lrs = (learning_rate,) * len(sizes) if np.ndim(learning_rate) == 0 else tuple(learning_rate)
-    if len(lrs) != len(sizes):
-        raise ValueError(f"learning_rate must be a number or one per stage ({len(sizes)}), "
-                         f"got {learning_rate!r}")
-    lrs = tuple(float(check_scalar("learning_rate", a, gt=0)) for a in lrs)
-    if not isinstance(optics, Optics):
-        raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
-    dtype = dtype or jnp.result_type(float)
-    b = float(height_bound)
-    if init is None:
-        h = 1e-4 * np.random.default_rng(seed).standard_normal((sizes[0], sizes[0]))
-    else:
+    if learning_rate is None:
+        if method == "adam":  # 0.05 on the coarsest grid down to 0.005 on the finest
+            learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
+        else:
+            learning_rate = tuple(0.02 * 0.5 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
+    lrs = _per_stage("learning_rate", learning_rate, len(sizes),
+                     lambda a: float(check_scalar("learning_rate", a, gt=0)))
+    if isinstance(init, str):
+        init = check_choice("init", init, INITS)
+    elif init is not None:
         h = np.asarray(init, np.float64)
         if h.ndim != 2 or h.shape[0] != h.shape[1] or not np.all(np.isfinite(h)):
-            raise ValueError(f"init must be a finite square (n, n) heightfield, got shape {h.shape}")
-        if np.any(np.abs(h) >= b):
-            raise ValueError(f"init heights must satisfy |h| < height_bound = {b}")
+            raise ValueError(f"init must be 'transport', 'flat' or a finite square (n, n) "
+                             f"heightfield, got shape {h.shape}")
+        if np.any(np.abs(h) >= height_bound):
+            raise ValueError(f"init heights must satisfy |h| < height_bound = {height_bound}")
+        init = h
+    else:
+        init = "flat"
+    return _Plan(r, sizes, tuple(supersample * s for s in sizes), its, lrs, method, init, levels,
+                 smoothing, smoothness, height_bound, slope_bound, slope_weight, water_steps,
+                 water, optics, seed, dtype or jnp.result_type(float))
+
+
+def _hyper(plan: _Plan, lr: float, grid: int) -> core.Hyper:
+    d = plan.dtype
+    # λ in units of the coarsest grid: the same smoothing length in world units at every stage
+    lam = plan.smoothing * (grid / plan.grids[0]) ** 2
+    return core.Hyper(jnp.asarray(lr, d), jnp.asarray(plan.smoothness, d),
+                      jnp.asarray(plan.height_bound, d), jnp.asarray(lam, d),
+                      jnp.asarray(plan.slope_bound, d), jnp.asarray(plan.slope_weight, d),
+                      plan.water)
+
+
+def _resize(h: np.ndarray, n: int) -> np.ndarray:
+    if h.shape[-1] == n:
+        return h
+    if h.shape[-1] > n:
+        return np.stack([resample(x, n) for x in h])
+    from skimage.transform import resize
+
+    return np.stack([resize(x, (n, n), order=1, mode="edge", anti_aliasing=False) for x in h])
+
+
+def _initial(plan: _Plan, targets: np.ndarray) -> np.ndarray:
+    """`(B, n, n)` starting heights on the first stage's grid."""
+    n, b = plan.grids[0], plan.height_bound
+    if isinstance(plan.init, np.ndarray):
+        return _resize(np.repeat(plan.init[None], targets.shape[0], 0), n)
+    rng = np.random.default_rng(plan.seed)
+    # flat water plus 1e-4-high noise: the box-footprint caustics have zero gradient at
+    # exactly flat water
+    noise = 1e-4 * rng.standard_normal((targets.shape[0], n, n))
+    if plan.init == "flat":
+        return noise
+    out = []
+    for t in targets:
+        h, _ = transport_heights(resample(t, plan.sizes[0]), n, optics=plan.optics, dtype=plan.dtype)
+        out.append(h * min(1.0, 0.8 * b / max(np.abs(h).max(), 1e-12)))
+    return np.stack(out) + noise
+
+
+def _chunks(iterations: int, most: int = 50) -> tuple:
+    """Split a stage's iterations into equal chunks (one compile), at most `most` long."""
+    if iterations <= most:
+        return (iterations,)
+    size = max(d for d in range(1, most + 1) if iterations % d == 0)
+    if size < 10:
+        return (iterations,)
+    return (size,) * (iterations // size)
+
+
+def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=None,
+        callback=None, verbose=False, time_stages=False):
+    """The coarse-to-fine stages on a batch of prepared targets `(B, R, R)` (mean 1).
+
+    `runner(states, targets, optics, hyper, cfg)` runs one chunk (default `_design.chunk_jit`),
+    `place(x)` puts an array with a leading batch axis on the devices (default as is).
+
+    **Returns:** a dict of `(B, …)` numpy arrays and per-stage timings.
+    """
+    runner = core.chunk_jit if runner is None else runner
+    place = (lambda x: x) if place is None else place
+    dtype = plan.dtype
+    h = _initial(plan, targets)
+    batch = targets.shape[0]
     histories, ends, per_it = [], [], []
-    for k, (n, it, lr) in enumerate(zip(sizes, its, lrs)):
-        t0 = time.perf_counter()
-        hyper = (jnp.asarray(lr, dtype), jnp.asarray(smoothness, dtype), jnp.asarray(b, dtype))
-        if h.shape[0] != n:
-            h = resample(h, n) if h.shape[0] > n else _upsample(h, n)
-        u = jnp.asarray(np.arctanh(np.clip(h / b, -0.999, 0.999)), dtype)
-        tk = jnp.asarray(resample(target, n), dtype)
-        cfg = _Config(n, int(it))
+    total_its, done = int(sum(plan.iterations)), 0
+    for k, (size, n, it, lr) in enumerate(zip(plan.sizes, plan.grids, plan.iterations, plan.learning_rates)):
+        h = _resize(h, n)
+        hyper = _hyper(plan, lr, n)
+        tk = place(jnp.asarray(np.stack([resample(t, size) for t in targets]), dtype))
+        u = core.parameter(jnp.asarray(h, dtype), hyper, plan.method)
+        z = jnp.zeros_like(u)
+        states = tuple(place(x) for x in (u, z, z, jnp.zeros((batch,), dtype)))
+        pieces = _chunks(it)
+        cfg = core.Config(size, pieces[0], plan.method, plan.levels, plan.water_steps)
         if time_stages:
-            jax.block_until_ready(_adam_stage(u, tk, optics, hyper, cfg))
-            t0 = time.perf_counter()
-        u, losses = jax.block_until_ready(_adam_stage(u, tk, optics, hyper, cfg))
+            jax.block_until_ready(runner(states, tk, plan.optics, hyper, cfg))
+        t0 = time.perf_counter()
+        stage_losses = []
+        for piece in pieces:
+            states, losses = runner(states, tk, plan.optics, hyper, cfg)
+            losses = np.asarray(losses, np.float64)
+            stage_losses.append(losses)
+            done += piece
+            if progress is not None:
+                progress({"stage": k, "size": size, "done": done, "total": total_its,
+                          "loss": float(np.mean(losses[:, -1]))})
         seconds = time.perf_counter() - t0
         per_it.append(seconds / it)
-        h = b * np.tanh(np.asarray(u, np.float64))
-        histories.append(np.asarray(losses))
-        ends.append(sum(len(x) for x in histories) - 1)
-        info = {"stage": k, "size": n, "iterations": int(it), "loss": float(losses[-1]),
-                "seconds": seconds, "seconds_per_iteration": seconds / it}
+        losses = np.concatenate(stage_losses, axis=1)
+        histories.append(losses)
+        ends.append(sum(x.shape[1] for x in histories) - 1)
+        h = np.asarray(core.design(jnp.asarray(states[0]), hyper, cfg), np.float64)
+        info = {"stage": k, "size": size, "grid": n, "iterations": int(it),
+                "loss": float(np.mean(losses[:, -1])), "seconds": seconds,
+                "seconds_per_iteration": seconds / it}
         if callback is not None:
             callback(info)
         if verbose:
-            print(f"  stage {k}: {n}²  {it} iterations  loss {float(losses[-1]):.3e}  "
-                  f"{1e3 * seconds / it:.1f} ms/iteration")
-    image = np.asarray(caustics(jnp.asarray(h, dtype), optics, r), np.float64)
+            print(f"  stage {k}: {size}² map, {n}² heights, {it} iterations, loss "
+                  f"{info['loss']:.3e}, {1e3 * seconds / it:.1f} ms/iteration")
+    cfg = core.Config(plan.resolution, 1, plan.method, plan.levels, plan.water_steps)
+    hyper = _hyper(plan, plan.learning_rates[-1], plan.grids[-1])
+    surfaces, images = [], []
+    for x in h:
+        s, img = core.render_jit(jnp.asarray(x, dtype), plan.optics, hyper, cfg)
+        surfaces.append(np.asarray(s, np.float64))
+        images.append(np.asarray(img, np.float64))
+    return {"design": h, "height": np.stack(surfaces), "image": np.stack(images),
+            "history": np.concatenate(histories, axis=1), "stage_ends": tuple(ends),
+            "seconds_per_iteration": tuple(per_it), "iterations": total_its}
+
+
+def result(plan: _Plan, out: dict, index: int, target: np.ndarray, started: float) -> HeightfieldFit:
+    """The `HeightfieldFit` of batch entry `index` of `run`'s output."""
+    image, height = out["image"][index], out["height"][index]
     final = float(image_loss(jnp.asarray(image), jnp.asarray(target)))
-    ssim, psnr = ssim_psnr(image / image.mean(), target)
+    ssim, psnr = ssim_psnr(image / max(image.mean(), 1e-12), target)
+    init = plan.init if isinstance(plan.init, str) else "given"
     return HeightfieldFit(
-        height=h, image=image, target=target, loss=final, history=np.concatenate(histories),
-        stage_ends=tuple(ends), ssim=ssim, psnr=psnr, iterations=int(sum(its)),
-        wall_time=time.perf_counter() - started, seconds_per_iteration=tuple(per_it),
+        height=height, image=image, target=target, loss=final,
+        history=out["history"][index], stage_ends=out["stage_ends"], ssim=ssim, psnr=psnr,
+        iterations=out["iterations"], wall_time=time.perf_counter() - started,
+        seconds_per_iteration=out["seconds_per_iteration"], max_slope=max_slope(height),
+        max_height=float(np.abs(height).max()),
+        initial_height=out["design"][index] if plan.water_steps else None,
+        method=plan.method, init=init,
     )
 
 
-def _upsample(h: np.ndarray, n: int) -> np.ndarray:
-    from skimage.transform import resize
+def read_target(target, resolution):
+    """A path or an array → the prepared `(R, R)` target (mean 1), checked."""
+    if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
+        return load_target(target, resolution)
+    return prepare_target(target, resolution)
 
-    return resize(h, (n, n), order=1, mode="edge", anti_aliasing=False)
+
+def fit_heightfield(
+    target,
+    *,
+    resolution: int | None = None,
+    sizes=None,
+    iterations=None,
+    optics: Optics | None = None,
+    height_bound: float = 0.3,
+    smoothness: float | None = None,
+    learning_rate=None,
+    init="transport",
+    seed: int = 0,
+    method: str = "smooth",
+    supersample: int = 1,
+    levels: int | None = None,
+    smoothing: float | None = None,
+    slope_bound: float | None = None,
+    slope_weight: float = 10.0,
+    water_steps: int = 0,
+    water: jc.WaterParams | None = None,
+    callback: Callable[[dict], None] | None = None,
+    progress: Callable[[dict], None] | None = None,
+    verbose: bool = False,
+    time_stages: bool = False,
+    dtype=None,
+) -> HeightfieldFit:
+    """Fit water heights whose floor caustics reproduce `target` (a photograph, a logo).
+
+    **Arguments:**
+
+    - `target`: image array `(H, H)`/`(H, H, C)` (non-negative, finite, not all black) or a
+      path; resampled to `resolution` (default `H`) and normalised to mean 1.
+    - `sizes`: the map sizes of the coarse-to-fine stages, ending at `resolution` (default
+      `default_sizes`); the heights of a stage are on a `supersample × size` grid.
+    - `iterations`: Adam steps per stage (an int, or one per stage; default 150 for
+      `"smooth"`, 200 for `"adam"`).
+    - `optics`: `inverse.Optics` (default `Optics()`); `height_bound`: `|h| < b`, world units.
+    - `method`: `"smooth"` (Large Steps: `h = b·tanh((I + λL)⁻¹u / b)`, max-normalised Adam)
+      or `"adam"` (`h = b·tanh(u)`, per-entry Adam); see the module docstring.
+    - `smoothing`: `λ` on the coarsest grid (scaled by the grid size squared on finer
+      stages: the same length in world units), default 4; `smoothness`: weight of
+      `mean(|∇h|²)` (default 0 for `"smooth"`, 1e-4 for `"adam"`).
+    - `learning_rate`: a float or one per stage (default: `"smooth"` 0.02 down to 0.01,
+      `"adam"` 0.05 down to 0.005, geometrically).
+    - `init`: `"transport"` (default: the Poisson transport heights of the first stage's
+      target, scaled into `0.8·b`), `"flat"` (flat water plus `1e-4` noise, `seed`), `None`
+      (= `"flat"`) or `(n, n)` heights (`|h| < b`).
+    - `supersample`: heights per map pixel along each axis (1–8; Mitsuba's tutorial uses 4).
+    - `levels`: scales of the multiscale loss (default 3 for `"smooth"`, 1 for `"adam"`).
+    - `slope_bound`: optional bound on `|∂h/∂x|`, `|∂h/∂z|` (dimensionless), enforced by the
+      penalty `slope_weight · mean(relu(|slope| − bound)²)`; the fit reports `max_slope`.
+    - `water_steps`: `> 0` fits the initial heights of a run of that many updates of `water`
+      (`WaterParams`, default the paper's) starting at rest; the caustic is the run's.
+    - `callback(dict)` after each stage; `progress(dict)` after each chunk of iterations
+      (`{"stage", "size", "done", "total", "loss"}`); `verbose` prints each stage.
+    - `time_stages`: compile each stage's chunk first and time the warm runs (benchmarks).
+
+    **Returns:** a `HeightfieldFit`.
+    """
+    started = time.perf_counter()
+    check_callable("callback", callback)
+    check_callable("progress", progress)
+    verbose = check_bool("verbose", verbose)
+    time_stages = check_bool("time_stages", time_stages)
+    target = read_target(target, resolution)
+    plan = make_plan(
+        target.shape[0], sizes=sizes, iterations=iterations, optics=optics,
+        height_bound=height_bound, smoothness=smoothness, learning_rate=learning_rate,
+        method=method, init=init, supersample=supersample, levels=levels, smoothing=smoothing,
+        slope_bound=slope_bound, slope_weight=slope_weight, water_steps=water_steps,
+        water=water, seed=seed, dtype=dtype,
+    )
+    out = run(plan, target[None], progress=progress, callback=callback, verbose=verbose,
+              time_stages=time_stages)
+    return result(plan, out, 0, target, started)

@@ -68,3 +68,33 @@ def ssim_psnr(image, target) -> tuple[float, float]:
     mse = float(np.mean((a - b) ** 2))
     psnr = PSNR_CAP if mse == 0 else float(peak_signal_noise_ratio(b, a, data_range=data_range))
     return ssim, min(psnr, PSNR_CAP)
+
+
+def pool(image: jnp.ndarray, factor: int) -> jnp.ndarray:
+    """Box average of `(..., R, R)` by an integer `factor` dividing `R`: `(..., R/f, R/f)`."""
+    if factor == 1:
+        return image
+    r = image.shape[-1]
+    if r % factor:
+        raise ValueError(f"factor must divide the image size {r}, got {factor}")
+    s = image.shape[:-2] + (r // factor, factor, r // factor, factor)
+    return jnp.mean(image.reshape(s), axis=(-3, -1))
+
+
+def multiscale_loss(image, target, levels: int = 1) -> jnp.ndarray:
+    """Sum over `levels` scales (`R, R/2, R/4, …`, box-averaged) of the brightness-independent
+    `loss` (scalar). Coarse levels see where light must go; level 1 is `loss` itself.
+
+    `levels` is static; scales that stop dividing `R` evenly, or fall below 4 pixels, are
+    left out. `image`, `target`: `(R, R)`.
+    """
+    image, target = _same_shape(image, target)
+    image, target = normalise(image), normalise(target)
+    r, total, f = image.shape[-1], 0.0, 1
+    for _ in range(max(int(levels), 1)):
+        if r % f or r // f < 4:
+            break
+        d = pool(image, f) - pool(target, f)
+        total = total + jnp.mean(d * d)
+        f *= 2
+    return total
