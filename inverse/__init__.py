@@ -3,13 +3,21 @@
 from importlib.metadata import PackageNotFoundError, version as _version
 
 from .drops import DropFit as DropFit, default_schedule as default_schedule, fit_drops as fit_drops
+from .batch import (
+    HeightfieldBatch as HeightfieldBatch,
+    device_mesh as device_mesh,
+    fit_heightfield_batch as fit_heightfield_batch,
+)
 from .freeform import HeightfieldFit as HeightfieldFit, fit_heightfield as fit_heightfield
 from .losses import (
     caustic_error as caustic_error,
     loss as loss,
+    multiscale_loss as multiscale_loss,
     residual as residual,
     ssim_psnr as ssim_psnr,
 )
+from .smooth import poisson_solve as poisson_solve, smooth_solve as smooth_solve
+from .transport import transport_heights as transport_heights
 from .model import drop_heights as drop_heights, render_drops as render_drops
 from .config import Optics as Optics
 from .params import Bounds as Bounds, constrain as constrain, unconstrain as unconstrain

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from jaxcaustics.files import check_output_dir, write_json
-from jaxcaustics.options import check_distinct, integer, option
+from jaxcaustics.options import check_distinct, integer, option, progress, real
 
 MAX_SIZE = 46340  # N² cells stay below 2**31 (int32 indices)
 
@@ -33,11 +33,25 @@ def add_parser(sub) -> None:
                    choices=("levenberg-marquardt", "gauss-newton", "bfgs"))
     f.add_argument("--starts", type=integer(1), default=4, help="random starts, batched with vmap")
     f.add_argument("--freeform", action="store_true", help="fit the heightfield itself")
-    f.add_argument("--iterations", type=integer(1), default=200, help="freeform: iterations per stage")
+    f.add_argument("--iterations", type=integer(1), default=None,
+                   help="freeform: iterations per stage (default 1000 smooth, 200 adam)")
+    f.add_argument("--method", choices=("smooth", "adam"), default="smooth",
+                   help="freeform: Large Steps smoothing + transport start, or plain Adam")
+    f.add_argument("--supersample", type=integer(1, 8), default=1,
+                   help="freeform: heights per map pixel along each axis")
+    f.add_argument("--height-bound", type=real(0, lo_open=True), default=None,
+                   help="freeform: |h| bound, world units (default 0.6 smooth, 0.3 adam)")
+    f.add_argument("--slope-bound", type=real(0, lo_open=True), default=None,
+                   help="freeform: penalise slopes above this (dimensionless)")
+    f.add_argument("--water-steps", type=integer(0), default=0,
+                   help="freeform: fit the initial heights of a run of this many water steps")
+    f.add_argument("--caustic", default=None,
+                   help="freeform: predicted caustic image (default <out>_caustic.png)")
     f.add_argument("--fit-time", action="store_true",
                    help="also fit each drop's fall step (smooth relaxation)")
     f.add_argument("--out", required=True, help="fit.json (drops) or heights.exr (freeform)")
-    f.add_argument("--plot", default=None, help="PNG: fitted caustic, target, convergence")
+    f.add_argument("--plot", default=None,
+                   help="PNG: fitted caustic, target, convergence (freeform default <out>_fit.png)")
     f.add_argument("--seed", type=integer(0), default=0)
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=main)
@@ -49,7 +63,7 @@ def main(args) -> int:
     Every argument is checked (and the target read) before any fitting or writing; bad ones
     raise `ValueError` naming the option.
     """
-    from jaxcaustics.image import check_writable, heights_to_image
+    from jaxcaustics.image import caustics_to_image, check_writable, heights_to_image
 
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     with option("--out"):
@@ -60,7 +74,18 @@ def main(args) -> int:
             plot = check_writable(args.plot)
             if plot.suffix.lower() != ".png":
                 raise ValueError(f"must be a .png file, got {str(plot)!r}")
-    check_distinct([("--out", out)] + ([("--plot", plot)] if plot else []), [("target", args.target)])
+    caustic = None
+    if args.freeform:
+        with option("--caustic"):
+            caustic = check_writable(args.caustic or out.with_name(out.stem + "_caustic.png"), 1)
+        if plot is None:
+            with option("--plot"):
+                plot = check_writable(out.with_name(out.stem + "_fit.png"))
+    elif args.caustic is not None:
+        raise ValueError("--caustic is a freeform output: add --freeform")
+    outputs = [("--out", out)] + ([("--plot", plot)] if plot else [])
+    outputs += [("--caustic", caustic)] if caustic else []
+    check_distinct(outputs, [("target", args.target)])
     resolution = args.resolution if args.resolution is not None else args.size
     if args.freeform and resolution != args.size:
         raise ValueError("--freeform fits the heights on the map grid: --resolution must equal --size")
@@ -74,15 +99,36 @@ def main(args) -> int:
     with option("target"):
         target = load_target(args.target, resolution)  # validates the image before any fitting
     if args.freeform:
-        say(f"fit {args.target}: freeform {resolution}² heightfield")
-        fit = fit_heightfield(target, iterations=args.iterations, verbose=not args.quiet)
-        h = fit.height
+        n = args.supersample * resolution
+        say(f"fit {args.target}: freeform {args.method}, {resolution}² map, {n}² heights"
+            + (f", initial heights of a {args.water_steps}-step run" if args.water_steps else ""))
+        bar = None
+
+        def show(info):
+            nonlocal bar
+            if bar is None:
+                bar = progress(info["total"], "fit", quiet=args.quiet)
+            bar.update(info["done"] - bar.n)
+            bar.set_postfix(stage=info["stage"], loss=f"{info['loss']:.3e}", refresh=False)
+
+        try:
+            fit = fit_heightfield(target, iterations=args.iterations, method=args.method,
+                                  supersample=args.supersample, height_bound=args.height_bound,
+                                  slope_bound=args.slope_bound, water_steps=args.water_steps,
+                                  seed=args.seed, progress=show)
+        finally:
+            if bar is not None:
+                bar.close()
+        h = fit.height if fit.initial_height is None else fit.initial_height
         with option("--out"):
             jc.write_image(out, heights_to_image(h, out))
         image = fit.image / fit.image.mean()
-        print(f"wrote {out} ({h.shape[0]}² heights, max |h| = {np.abs(h).max():.4g}); "
-              f"SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, {fit.iterations} iterations, "
-              f"{1e3 * fit.seconds_per_iteration[-1]:.1f} ms/iteration at {h.shape[0]}² (incl. compile)")
+        with option("--caustic"):
+            jc.write_image(caustic, caustics_to_image(image, caustic))
+        what = "initial heights of the run" if fit.initial_height is not None else "heights"
+        print(f"wrote {out} ({h.shape[0]}² {what}, max |h| = {np.abs(h).max():.4g}, max slope "
+              f"{fit.max_slope:.3g}) and {caustic}; SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, "
+              f"{fit.iterations} iterations in {fit.wall_time:.1f} s (incl. compile)")
     else:
         say(f"fit {args.target}: {args.drops} drops, {args.steps} steps, {args.size}² water, "
             f"{resolution}² map, {args.solver}, {args.starts} starts")

@@ -138,7 +138,7 @@ def make_plan(
     sizes=None,
     iterations=None,
     optics=None,
-    height_bound=0.3,
+    height_bound=None,
     smoothness=None,
     learning_rate=None,
     method="smooth",
@@ -156,13 +156,15 @@ def make_plan(
     """Check every fit option (before any work) and fill in the method's defaults."""
     method = check_choice("method", method, core.METHODS)
     seed = check_int("seed", seed, minimum=0)
+    if height_bound is None:
+        height_bound = 0.6 if method == "smooth" else 0.3
     height_bound = float(check_scalar("height_bound", height_bound, gt=0))
     smooth_default = 0.0 if method == "smooth" else 1e-4
     smoothness = float(check_scalar("smoothness", smooth_default if smoothness is None else smoothness, ge=0))
     supersample = check_int("supersample", supersample, minimum=1, maximum=8)
     levels = check_int("levels", (3 if method == "smooth" else 1) if levels is None else levels,
                        minimum=1, maximum=8)
-    smoothing = float(check_scalar("smoothing", 4.0 if smoothing is None else smoothing, ge=0))
+    smoothing = float(check_scalar("smoothing", 0.25 if smoothing is None else smoothing, ge=0))
     slope_bound = float("inf") if slope_bound is None else float(check_scalar("slope_bound", slope_bound, gt=0))
     slope_weight = float(check_scalar("slope_weight", slope_weight, ge=0))
     water_steps = check_int("water_steps", water_steps, minimum=0)
@@ -172,7 +174,7 @@ def make_plan(
         raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
     r = resolution
     if sizes is None:
-        sizes = default_sizes(r)
+        sizes = default_sizes(r) if method == "adam" else (r,)
     else:
         if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__len__"):
             raise TypeError(f"sizes must be a sequence of grid sizes, got {sizes!r}")
@@ -180,7 +182,7 @@ def make_plan(
     if not sizes or sizes[-1] != r:
         raise ValueError(f"sizes must be grid sizes >= 4 ending at the resolution {r}, got {sizes}")
     if iterations is None:
-        iterations = 200 if method == "adam" else 150
+        iterations = 200 if method == "adam" else 1000
     its = (iterations,) * len(sizes) if np.ndim(iterations) == 0 else tuple(iterations)
     if len(its) != len(sizes):
         raise ValueError(f"iterations must be an integer >= 1 or one per stage ({len(sizes)}), "
@@ -190,7 +192,7 @@ def make_plan(
         if method == "adam":  # 0.05 on the coarsest grid down to 0.005 on the finest
             learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
         else:
-            learning_rate = tuple(0.02 * 0.5 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
+            learning_rate = 0.1
     lrs = _per_stage("learning_rate", learning_rate, len(sizes),
                      lambda a: float(check_scalar("learning_rate", a, gt=0)))
     if isinstance(init, str):
@@ -212,8 +214,8 @@ def make_plan(
 
 def _hyper(plan: _Plan, lr: float, grid: int) -> core.Hyper:
     d = plan.dtype
-    # λ in units of the coarsest grid: the same smoothing length in world units at every stage
-    lam = plan.smoothing * (grid / plan.grids[0]) ** 2
+    # λ = (ℓ / dx)²: the same smoothing length ℓ (world units) on every grid
+    lam = (plan.smoothing * grid / 2.0) ** 2
     return core.Hyper(jnp.asarray(lr, d), jnp.asarray(plan.smoothness, d),
                       jnp.asarray(plan.height_bound, d), jnp.asarray(lam, d),
                       jnp.asarray(plan.slope_bound, d), jnp.asarray(plan.slope_weight, d),
@@ -318,7 +320,8 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
         images.append(np.asarray(img, np.float64))
     return {"design": h, "height": np.stack(surfaces), "image": np.stack(images),
             "history": np.concatenate(histories, axis=1), "stage_ends": tuple(ends),
-            "seconds_per_iteration": tuple(per_it), "iterations": total_its}
+            "seconds_per_iteration": tuple(per_it), "iterations": total_its,
+            "parameters": states[0]}
 
 
 def result(plan: _Plan, out: dict, index: int, target: np.ndarray, started: float) -> HeightfieldFit:
@@ -352,7 +355,7 @@ def fit_heightfield(
     sizes=None,
     iterations=None,
     optics: Optics | None = None,
-    height_bound: float = 0.3,
+    height_bound: float | None = None,
     smoothness: float | None = None,
     learning_rate=None,
     init="transport",
@@ -378,17 +381,19 @@ def fit_heightfield(
     - `target`: image array `(H, H)`/`(H, H, C)` (non-negative, finite, not all black) or a
       path; resampled to `resolution` (default `H`) and normalised to mean 1.
     - `sizes`: the map sizes of the coarse-to-fine stages, ending at `resolution` (default
-      `default_sizes`); the heights of a stage are on a `supersample × size` grid.
-    - `iterations`: Adam steps per stage (an int, or one per stage; default 150 for
+      one stage `(R,)` for `"smooth"` (the transport start does the coarse work),
+      `default_sizes` for `"adam"`); a stage's heights are on a `supersample × size` grid.
+    - `iterations`: Adam steps per stage (an int, or one per stage; default 1000 for
       `"smooth"`, 200 for `"adam"`).
-    - `optics`: `inverse.Optics` (default `Optics()`); `height_bound`: `|h| < b`, world units.
+    - `optics`: `inverse.Optics` (default `Optics()`); `height_bound`: `|h| < b`, world
+      units (default 0.6 for `"smooth"`, 0.3 for `"adam"`; the pool is `optics.depth` deep).
     - `method`: `"smooth"` (Large Steps: `h = b·tanh((I + λL)⁻¹u / b)`, max-normalised Adam)
       or `"adam"` (`h = b·tanh(u)`, per-entry Adam); see the module docstring.
-    - `smoothing`: `λ` on the coarsest grid (scaled by the grid size squared on finer
-      stages: the same length in world units), default 4; `smoothness`: weight of
+    - `smoothing`: the smoothing length `ℓ` of `"smooth"` in world units (default 0.25):
+      `λ = (ℓ / dx)²` on each grid; `smoothness`: weight of
       `mean(|∇h|²)` (default 0 for `"smooth"`, 1e-4 for `"adam"`).
-    - `learning_rate`: a float or one per stage (default: `"smooth"` 0.02 down to 0.01,
-      `"adam"` 0.05 down to 0.005, geometrically).
+    - `learning_rate`: a float or one per stage (default: `"smooth"` 0.1 (world units of
+      `u`), `"adam"` 0.05 down to 0.005 geometrically).
     - `init`: `"transport"` (default: the Poisson transport heights of the first stage's
       target, scaled into `0.8·b`), `"flat"` (flat water plus `1e-4` noise, `seed`), `None`
       (= `"flat"`) or `(n, n)` heights (`|h| < b`).
