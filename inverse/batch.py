@@ -47,6 +47,9 @@ def _sharded_chunk(states, targets, optics, hyper, cfg, mesh):
         mesh=mesh,
         in_specs=(P(AXIS), P(AXIS), P(), P()),
         out_specs=(P(AXIS), P(AXIS)),
+        # the renderer's `lax.cond`s (materialised footprints) mix per-device and replicated
+        # values; every device runs its own problems, so no cross-device checking is needed
+        check_vma=False,
     )
     return f(states, targets, optics, hyper)
 

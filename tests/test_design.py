@@ -181,3 +181,22 @@ def test_bad_targets_give_clear_errors(target, match):
 def test_bad_options_give_clear_errors(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         inv.fit_heightfield(np.ones((16, 16)), **kwargs)
+
+
+def test_cli_freeform_writes_heights_caustic_and_summary(tmp_path, capsys):
+    from jaxcaustics import cli
+
+    png = tmp_path / "photo.png"
+    jc.write_image(png, np.asarray(_photo(16) / _photo(16).max(), np.float32))
+    out = tmp_path / "h.exr"
+    rc = cli.main(["fit", str(png), "--freeform", "--size", "16", "--iterations", "20", "--out", str(out)])
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert "fit:" in captured.err and "20/20" in captured.err  # the tqdm bar reached the end
+    assert "SSIM" in captured.out and "max slope" in captured.out
+    h = jc.read_image(out)
+    assert h.shape[:2] == (16, 16) and np.abs(h).max() > 1e-3 and np.abs(h).max() < 0.6  # world units
+    caustic = jc.read_image(tmp_path / "h_caustic.png")
+    assert caustic.shape[:2] == (16, 16)
+    plot = jc.read_image(tmp_path / "h_fit.png")
+    assert plot.ndim == 3 and plot.shape[1] > 2 * plot.shape[0]  # fit | target | loss curve

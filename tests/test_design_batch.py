@@ -48,12 +48,14 @@ def test_sharded_batch_equals_unsharded_and_is_split():
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["count"] == 3 and len(out["devices"]) == 2
-    # 3 targets padded to 4: two rows on each device, disjoint; one device holds all unsharded
+    # 3 targets padded to 4: two rows on each device, disjoint
     assert sorted(map(tuple, out["shards"])) == [(0, 1), (2, 3)]
-    assert out["single_shards"] == [[0, 1, 2, 3]]
+    assert out["single_shards"] == [[0, 1, 2]]  # one device: no padding
     assert sorted(map(tuple, out["held"].values())) == [(0, 1), (2, 3)]
-    # float64: the same arithmetic per problem, sharded or not, batched or alone
-    assert out["diff_single"] <= 1e-12 * out["scale"], out
-    assert out["diff_alone"] <= 1e-12 * out["scale"], out
-    assert out["diff_hist"] <= 1e-12, out
+    # float64: the same arithmetic per problem, sharded or not, batched or alone; XLA fuses
+    # a 1-, 2- or 3-row map differently, and 40 max-normalised Adam steps amplify the last-bit
+    # differences to ~1e-11 (a row on the wrong device or target would differ by ~1e-1)
+    assert out["diff_single"] <= 1e-9 * out["scale"], out
+    assert out["diff_alone"] <= 1e-9 * out["scale"], out
+    assert out["diff_hist"] <= 1e-9, out
     assert min(out["ssim"]) > 0.2

@@ -173,7 +173,8 @@ def test_bounds_reparameterisation_round_trip():
 
 
 def test_fit_heightfield_logo_improves():
-    fit = inv.fit_heightfield(inv.logo_target(32), sizes=(16, 32), iterations=40)
+    fit = inv.fit_heightfield(inv.logo_target(32), sizes=(16, 32), iterations=40, method="adam",
+                              init=None)
     assert fit.height.shape == (32, 32) and np.all(np.abs(fit.height) < 0.3)
     assert np.all(np.isfinite(fit.history)) and fit.history[-1] < 0.5 * fit.history[0]
     assert fit.iterations == 80 and len(fit.seconds_per_iteration) == 2 and fit.ssim > 0.3

@@ -1,0 +1,127 @@
+"""`jaxcaustics bench design`: freeform caustic design on photographs and a logo, per method.
+
+Targets: scikit-image's `camera`, `astronaut` (luminance) and `coffee` (luminance, centre
+square) photographs and `inverse.logo_target`, at 128² and 256² (`--quick`: 64², `camera`
+and the logo, fewer iterations). Methods (each `fit_heightfield` with its defaults otherwise):
+
+- `adam`: the tutorial's set-up (`method="adam"`, flat start, 3 coarse-to-fine stages);
+- `smooth`: Large Steps' parameterisation and Adam from flat water (`init="flat"`);
+- `transport`: the same from the Poisson transport start (the default of `fit_heightfield`).
+
+Per fit: SSIM and PSNR against the target, wall seconds (the first fit of each method and
+resolution compiles: it is flagged `compiled`; the logo goes first so that the photographs
+time warm), iterations, the largest slope and height the design needs. Writes
+`<out>/design.json`, `<out>/design.png` (SSIM against time) and, at the full size, the fit
+pictures `<out>/design_<target>_<R>.png` (fitted caustic | target | convergence).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import numpy as np
+
+METHODS = {
+    "adam": dict(method="adam", init="flat"),
+    "smooth": dict(method="smooth", init="flat"),
+    "transport": dict(method="smooth", init="transport"),
+}
+
+
+def targets(resolution: int, names=None) -> dict:
+    """Name → `(R, R)` luminance targets (mean 1) for the benchmark."""
+    import skimage.data as data
+
+    import inverse as inv
+
+    def square(a):
+        h, w = a.shape[:2]
+        s = min(h, w)
+        return a[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]
+
+    make = {
+        "logo": lambda: inv.logo_target(resolution),
+        "camera": lambda: inv.prepare_target(data.camera().astype(float), resolution),
+        "astronaut": lambda: inv.prepare_target(data.astronaut().astype(float), resolution),
+        "coffee": lambda: inv.prepare_target(square(data.coffee()).astype(float), resolution),
+    }
+    return {k: make[k]() for k in (names or make)}
+
+
+def main(args) -> int:
+    import jax
+
+    import inverse as inv
+    from inverse.plot import write_summary
+    from jaxcaustics.files import write_json
+    from jaxcaustics.image import write_figure
+
+    quick = bool(getattr(args, "quick", False))
+    out = os.fspath(getattr(args, "out", "bench"))
+    os.makedirs(out, exist_ok=True)
+    sizes = (64,) if quick else (128, 256)
+    names = ("logo", "camera") if quick else ("logo", "camera", "astronaut", "coffee")
+    extra = {"adam": dict(iterations=60), "smooth": dict(iterations=200),
+             "transport": dict(iterations=200)} if quick else {}
+    report = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+              "load_average": os.getloadavg(), "jax": jax.__version__,
+              "backend": jax.default_backend(), "methods": {k: v | extra.get(k, {}) for k, v in METHODS.items()},
+              "fits": []}
+    print(f"design bench: {', '.join(names)} at {', '.join(f'{r}²' for r in sizes)} "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus)")
+    print(f"{'target':<11}{'R':>5}{'method':>11}{'SSIM':>7}{'PSNR':>7}{'s':>8}{'its':>6}"
+          f"{'slope':>7}{'max|h|':>8}")
+    for r in sizes:
+        for name, target in targets(r, names).items():
+            for method, opts in METHODS.items():
+                opts = opts | extra.get(method, {})
+                t0 = time.perf_counter()
+                fit = inv.fit_heightfield(target, **opts)
+                seconds = time.perf_counter() - t0
+                row = {"target": name, "resolution": r, "method": method, "ssim": fit.ssim,
+                       "psnr": fit.psnr, "seconds": seconds, "iterations": fit.iterations,
+                       "max_slope": fit.max_slope, "max_height": fit.max_height,
+                       "loss": fit.loss, "compiled": name == names[0]}
+                report["fits"].append(row)
+                print(f"{name:<11}{r:>5}{method:>11}{fit.ssim:>7.3f}{fit.psnr:>7.2f}"
+                      f"{seconds:>8.1f}{fit.iterations:>6}{fit.max_slope:>7.2f}{fit.max_height:>8.3f}"
+                      f"{'  (compiles)' if row['compiled'] else ''}", flush=True)
+                if method == "transport":
+                    pic = os.path.join(out, f"design_{name}_{r}.png")
+                    write_summary(pic, fit.image / fit.image.mean(), fit.target, fit.history,
+                                  fit.stage_ends)
+        path = os.path.join(out, "design.json")
+        write_json(path, report)  # after each size: a partial run still leaves its rows
+    write_figure(os.path.join(out, "design.png"), figure(report["fits"]), dpi=100)
+    print(f"wrote {path} and {os.path.join(out, 'design.png')}")
+    return 0
+
+
+def figure(rows):
+    """SSIM against wall seconds, one colour per method, one marker per resolution."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.subplots()
+    colours = {"adam": "tab:gray", "smooth": "tab:blue", "transport": "tab:red"}
+    markers = {64: "s", 128: "o", 256: "^"}
+    for row in rows:
+        ax.scatter(row["seconds"], row["ssim"], color=colours.get(row["method"], "k"),
+                   marker=markers.get(row["resolution"], "x"),
+                   facecolors="none" if row["compiled"] else None)
+        ax.annotate(row["target"], (row["seconds"], row["ssim"]), fontsize=7,
+                    xytext=(3, 2), textcoords="offset points")
+    for m, c in colours.items():
+        ax.scatter([], [], color=c, label=m)
+    for r, mk in markers.items():
+        if any(row["resolution"] == r for row in rows):
+            ax.scatter([], [], color="k", marker=mk, label=f"{r}²")
+    ax.set_xscale("log")
+    ax.set_xlabel("wall seconds per fit (hollow: includes compiling)")
+    ax.set_ylabel("SSIM against the target")
+    ax.set_title("freeform caustic design: quality against time")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    return fig
