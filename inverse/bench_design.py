@@ -10,7 +10,8 @@ and the logo, fewer iterations). Methods (each `fit_heightfield` with its defaul
 
 Per fit: SSIM and PSNR against the target, wall seconds (the first fit of each method and
 resolution compiles: it is flagged `compiled`; the logo goes first so that the photographs
-time warm), iterations, the largest slope and height the design needs. Writes
+time warm), iterations, the largest slope and height the design needs, and the grain
+across the target's flat regions (`inverse.losses.flat_grain`). Writes
 `<out>/design.json`, `<out>/design.png` (SSIM against time) and, at the full size, the fit
 pictures `<out>/design_<target>_<R>.png` (fitted caustic | target | convergence).
 """
@@ -54,6 +55,7 @@ def main(args) -> int:
     import jax
 
     import inverse as inv
+    from inverse.losses import flat_grain
     from inverse.plot import write_summary
     from jaxcaustics.files import write_json
     from jaxcaustics.image import write_figure
@@ -72,7 +74,7 @@ def main(args) -> int:
     print(f"design bench: {', '.join(names)} at {', '.join(f'{r}²' for r in sizes)} "
           f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus)")
     print(f"{'target':<11}{'R':>5}{'method':>11}{'SSIM':>7}{'PSNR':>7}{'s':>8}{'its':>6}"
-          f"{'slope':>7}{'max|h|':>8}")
+          f"{'slope':>7}{'max|h|':>8}{'grain':>7}")
     for r in sizes:
         for name, target in targets(r, names).items():
             for method, opts in METHODS.items():
@@ -83,10 +85,12 @@ def main(args) -> int:
                 row = {"target": name, "resolution": r, "method": method, "ssim": fit.ssim,
                        "psnr": fit.psnr, "seconds": seconds, "iterations": fit.iterations,
                        "max_slope": fit.max_slope, "max_height": fit.max_height,
-                       "loss": fit.loss, "compiled": name == names[0]}
+                       "loss": fit.loss, "compiled": name == names[0],
+                       "grain": flat_grain(fit.image, fit.target)}
                 report["fits"].append(row)
                 print(f"{name:<11}{r:>5}{method:>11}{fit.ssim:>7.3f}{fit.psnr:>7.2f}"
                       f"{seconds:>8.1f}{fit.iterations:>6}{fit.max_slope:>7.2f}{fit.max_height:>8.3f}"
+                      f"{row['grain']:>7.3f}"
                       f"{'  (compiles)' if row['compiled'] else ''}", flush=True)
                 if method == "transport":
                     pic = os.path.join(out, f"design_{name}_{r}.png")

@@ -240,7 +240,8 @@ def _initial(plan: _Plan, targets: np.ndarray) -> np.ndarray:
     rng = np.random.default_rng(plan.seed)
     # flat water plus 1e-4-high noise: the box-footprint caustics have zero gradient at
     # exactly flat water
-    noise = 1e-4 * rng.standard_normal((targets.shape[0], n, n))
+    # (the same for every target of a batch: a batched fit equals the fits one by one)
+    noise = 1e-4 * np.repeat(rng.standard_normal((1, n, n)), targets.shape[0], 0)
     if plan.init == "flat":
         return noise
     out = []

@@ -98,3 +98,25 @@ def multiscale_loss(image, target, levels: int = 1) -> jnp.ndarray:
         total = total + jnp.mean(d * d)
         f *= 2
     return total
+
+
+def flat_grain(image, target, *, window: int = 5, flat: float = 0.02) -> float:
+    """Grain of a fitted caustic where the target is flat: the RMS of `image − mean3×3(image)`
+    (both normalised to mean 1) over the pixels whose `window × window` neighbourhood of the
+    target varies by less than `flat` (standard deviation); NaN without flat pixels.
+
+    Salt-and-pepper noise across a logo's background scores high; a clean fit ~0.
+    """
+    from scipy.ndimage import uniform_filter
+
+    image, target = _same_shape(image, target)
+    a = np.asarray(image, np.float64)
+    b = np.asarray(target, np.float64)
+    a, b = a / max(a.mean(), 1e-12), b / max(b.mean(), 1e-12)
+    mean = uniform_filter(b, window, mode="reflect")
+    std = np.sqrt(np.maximum(uniform_filter(b * b, window, mode="reflect") - mean**2, 0.0))
+    mask = std < flat
+    if not mask.any():
+        return float("nan")
+    high = a - uniform_filter(a, 3, mode="reflect")
+    return float(np.sqrt(np.mean(high[mask] ** 2)))

@@ -8,10 +8,15 @@ Monge–Ampère equation of light conservation, `1 + ∇²φ = 1 / target`, beco
 `target = 1 + δ` the Poisson problem `∇²φ = −δ` with reflecting edges (no light leaves the
 pool), solved exactly with the DCT (`inverse.smooth.poisson_solve`).
 
-Beyond small contrasts the linearisation is only a first step, so `transport_heights` iterates
-it as a fixed point on the rendered caustic `I(h)`: `h ← h + α · φ / (D (1 − 1/n))` with
-`∇²φ = I(h) − target` (too little light where the target is bright gives `∇²φ < 0`, a bump that
-focuses light there). Each iteration is one forward render and one DCT solve (no gradient).
+Beyond small contrasts the linearisation is only a first step, so `transport_heights`
+iterates it on the full equation pulled back to the water grid: with the current map
+`T(x) = x + ∇φ(x)` and `J(x) = target(T(x)) · det(I + ∇∇φ(x))` (1 where light is conserved),
+`φ ← φ + α ψ` with `∇²ψ = −log J` (where the footprint is too large for the target's
+brightness, `J > 1`: a bump in `φ` that focuses the light). Each iteration is a bilinear lookup of the target,
+finite differences and one DCT solve; no rendering, no gradients. Dark targets are floored at
+`floor` (mean 1) so that `log J` stays finite. The thin-lens model ignores Snell's nonlinearity
+and the heights' own offset from the floor: it is a start for the gradient fit, which renders
+exactly.
 """
 
 from __future__ import annotations
@@ -107,10 +112,11 @@ def transport_heights(
     - `optics`: `inverse.Optics` (default `Optics()`); the displacement per slope uses its depth
       and index (a vertical sun is assumed by the model; other suns still converge slower).
     - `iterations`: Poisson fixed-point iterations (≥ 1; the first is the linearised
-      transport from flat water); `step`: their relaxation `α` in `(0, 2)`.
+      transport from flat water); `step`: their relaxation `α` in `(0, 2)`; `floor`: the
+      darkest target level kept (relative to the mean, in `(0, 1]`).
 
-    **Returns:** `(heights (n, n), losses (iterations,))`, `losses[k]` the mean squared
-    difference of the normalised caustic and the target before update `k`.
+    **Returns:** `(heights (n, n), losses (iterations,))`, `losses[k]` the mean of
+    `(log J)²` before update `k` (0 when the thin-lens map conserves light exactly).
     """
     optics = Optics() if optics is None else optics
     if not isinstance(optics, Optics):

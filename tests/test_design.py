@@ -200,3 +200,14 @@ def test_cli_freeform_writes_heights_caustic_and_summary(tmp_path, capsys):
     assert caustic.shape[:2] == (16, 16)
     plot = jc.read_image(tmp_path / "h_fit.png")
     assert plot.ndim == 3 and plot.shape[1] > 2 * plot.shape[0]  # fit | target | loss curve
+
+
+def test_flat_regions_of_a_logo_fit_are_free_of_grain():
+    from inverse.losses import flat_grain
+
+    t = inv.logo_target(32)
+    adam = inv.fit_heightfield(t, method="adam", init=None, sizes=(32,), iterations=100)
+    smooth = inv.fit_heightfield(t, iterations=100)
+    g_adam, g_smooth = flat_grain(adam.image, t), flat_grain(smooth.image, t)
+    assert np.isfinite(g_adam) and g_smooth < 0.5 * g_adam, (g_smooth, g_adam)
+    assert flat_grain(t, t) == pytest.approx(0.0, abs=1e-12)

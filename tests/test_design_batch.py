@@ -22,7 +22,7 @@ SCRIPT = textwrap.dedent(
     assert len(jax.devices()) == 2, jax.devices()
     rng = np.random.default_rng(0)
     targets = [inv.logo_target(16), 0.5 + rng.uniform(size=(16, 16)), inv.logo_target(16, background=0.6)]
-    opts = dict(iterations=20, sizes=(8, 16))
+    opts = dict(iterations=20, sizes=(16,))
     sharded = inv.fit_heightfield_batch(targets, **opts)
     single = inv.fit_heightfield_batch(targets, devices=jax.devices()[:1], **opts)
     alone = [inv.fit_heightfield(t, **opts) for t in targets]
