@@ -238,17 +238,17 @@ def _initial(plan: _Plan, targets: np.ndarray) -> np.ndarray:
     if isinstance(plan.init, np.ndarray):
         return _resize(np.repeat(plan.init[None], targets.shape[0], 0), n)
     rng = np.random.default_rng(plan.seed)
-    # flat water plus 1e-4-high noise: the box-footprint caustics have zero gradient at
-    # exactly flat water
-    # (the same for every target of a batch: a batched fit equals the fits one by one)
-    noise = 1e-4 * np.repeat(rng.standard_normal((1, n, n)), targets.shape[0], 0)
+    # flat water plus noise 1e-4·(64/n) high (slopes ~0.3 % whatever the grid): the
+    # box-footprint caustics have zero gradient at exactly flat water. The same for every
+    # target of a batch: a batched fit equals the fits one by one.
+    noise = 1e-4 * min(1.0, 64 / n) * np.repeat(rng.standard_normal((1, n, n)), targets.shape[0], 0)
     if plan.init == "flat":
         return noise
     out = []
     for t in targets:
         h, _ = transport_heights(resample(t, plan.sizes[0]), n, optics=plan.optics, dtype=plan.dtype)
         out.append(h * min(1.0, 0.8 * b / max(np.abs(h).max(), 1e-12)))
-    return np.stack(out) + noise
+    return np.stack(out)  # smooth transport heights: no noise needed
 
 
 def _chunks(iterations: int, most: int = 50) -> tuple:
