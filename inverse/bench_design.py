@@ -22,7 +22,6 @@ import os
 import platform
 import time
 
-import numpy as np
 
 METHODS = {
     "adam": dict(method="adam", init="flat"),

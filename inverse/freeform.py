@@ -26,7 +26,6 @@ import dataclasses
 import time
 from typing import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -29,7 +29,6 @@ import numpy as np
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
 
 from .config import Optics
-from .model import caustics
 from .smooth import poisson_solve
 from .targets import prepare_target
 
