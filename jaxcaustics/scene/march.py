@@ -51,6 +51,24 @@ def _closest_depth(receiver, depth, u, v, d):
     return best
 
 
+def _object_span(env, scene, corner, t, t0, s_max):
+    """Ray parameters `(lo, hi)` where each ray's light-space depth enters and leaves the
+    range of depths of the objects' (spheres', meshes') texels in `env` (clipped to
+    `[0, s_max]`; both 0 without objects)."""
+    sg = jax.lax.stop_gradient
+    is_object = env.receiver >= scene.object_offset
+    d_lo = sg(jnp.min(jnp.where(is_object, env.depth, jnp.inf)))
+    d_hi = sg(jnp.max(jnp.where(is_object, env.depth, -jnp.inf)))
+    any_object = jnp.isfinite(d_lo)
+    # d(s) = (corner_y + s·t_y)/t0_y, increasing in s for downward rays.
+    rate = jnp.where(t[1] < 0, t[1] / t0[1], 1.0)
+
+    def at(d):
+        return jnp.clip((jnp.where(any_object, d, 0.0) - corner[1] / t0[1]) / rate, 0.0, s_max)
+
+    return at(d_lo), at(d_hi)
+
+
 def march(env, scene, corner, t, entry, steps: int, refine: int):
     """March the rays `corner + s·t` (`(x, y, z)` tuples, `(N+1, N+1)`) against `env`.
 
@@ -78,17 +96,31 @@ def march(env, scene, corner, t, entry, steps: int, refine: int):
         depth, du, dv = bilinear(depth_map, u, v)
         return d - depth, (u, v, du, dv)
 
-    step = s_max / steps
+    if refine == 0:
+        # The paper's march: `steps` equal steps over the whole span.
+        def sample(k):
+            return (k + 1).astype(s_max.dtype) * (s_max / steps)
+    else:
+        # Bracketing: only the objects can make a root that a secant search from a wide
+        # bracket misses (the pool's depth is continuous in light space), so the coarse
+        # samples cover the objects' depth range and one last sample the rest of the span.
+        lo_s, hi_s = _object_span(env, scene, corner, t, t0, s_max)
+
+        def sample(k):
+            last = k == steps - 1
+            frac = k.astype(s_max.dtype) / max(steps - 2, 1)
+            return jnp.where(last, s_max, lo_s + frac * (hi_s - lo_s))
 
     # Loop carries are single arrays: with several outputs XLA CPU recomputes the texture
     # lookups once per output (measured 5× slower per step).
     def coarse(k, first):
-        return jnp.minimum(first, jnp.where(sg(f((k + 1) * step)[0]) >= 0, k, steps))
+        return jnp.minimum(first, jnp.where(sg(f(sample(k))[0]) >= 0, k, steps))
 
     first = jax.lax.fori_loop(0, steps, coarse, jnp.full(jnp.shape(s_max), steps, jnp.int32))
     found = first < steps
-    hi = (jnp.minimum(first, steps - 1) + 1).astype(s_max.dtype) * step
-    lo = hi - step
+    k_hit = jnp.minimum(first, steps - 1)
+    hi = sample(k_hit)
+    lo = jnp.where(k_hit > 0, sample(jnp.maximum(k_hit - 1, 0)), 0.0)
     if refine == 0:
         s = hi
     else:
