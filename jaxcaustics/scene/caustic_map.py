@@ -80,17 +80,26 @@ def _group_flux(receiver, weight, entry, scene):
     return jnp.stack([entry * cell_mean(jnp.where(group == g, weight, 0.0)) for g in range(count)])
 
 
-def _corner_hits(height, scene, light, ior, env, fresnel: bool, method: str, steps, refine):
-    """Per corner: light-space `(u, v)`, receiver id and weight; per cell: entry area (world)."""
+def _corner_hits(height, scene, light, ior, env, fresnel: bool, method: str, steps, refine, valid):
+    """Per corner: light-space `(u, v)`, receiver id and weight; per cell: entry area (world).
+
+    The ray casts are materialised (`valid`: see `_kernels.materialized`): XLA would otherwise
+    repeat them in every consumer (measured: 0.5 ms of 2 at N = 256 on the default scene)."""
     frame = light_frame(light, ior) if env is None else env.frame
     corner, t, trans, (ex, ez) = _corner_rays(height, frame, ior, fresnel)
     if method == "exact":
-        blocked_by, _ = above_water(scene, corner, frame, sky_distance(scene, frame.l[1]))
-        hit = intersect(scene, corner, t)
-        u, v, _ = ray_chart(corner, t, hit.s, frame.t0)
-        receiver, lands = hit.receiver, hit.hit
+        def casts(corner, t, scene):
+            blocked_by, _ = above_water(scene, corner, frame, sky_distance(scene, frame.l[1]))
+            hit = intersect(scene, corner, t)
+            return blocked_by, hit.s, hit.receiver, hit.hit
+
+        blocked_by, s, receiver, lands = materialized(casts, valid, corner, t, scene)
+        u, v, _ = ray_chart(corner, t, s, frame.t0)
     else:
-        blocked_by, u, v, receiver, lands = march(env, scene, corner, t, (ex, ez), steps, refine)
+        def casts(corner, t, ex, ez, env, scene):
+            return march(env, scene, corner, t, (ex, ez), steps, refine)
+
+        blocked_by, u, v, receiver, lands = materialized(casts, valid, corner, t, ex, ez, env, scene)
     direct = (1.0 / flat_transmittance(jnp.stack(frame.l), ior)) if fresnel else 1.0
     blocked = blocked_by >= 0
     u = jnp.where(blocked, ex, u)
@@ -109,7 +118,7 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
     valid = (scene.depth > 0) & (height[0, 0] == height[0, 0])
 
     def hits(h, s, l, i, e):
-        return _corner_hits(h, s, l, i, e, fresnel, method, steps, refine)
+        return _corner_hits(h, s, l, i, e, fresnel, method, steps, refine, valid)
 
     def fields(h, s, l, i, e):
         # Materialised once: XLA would otherwise recompute the ray casts in every consumer.
@@ -122,7 +131,10 @@ def _scene_map(height, scene, light, ior, env, resolution: int, fresnel: bool, m
     maps = jax.vmap(lambda f: box_splat(px, pz, f, r, taps, valid=valid))(flux)
     if scene.pool:
         frame = light_frame(light, ior) if env is None else env.frame
-        maps = jnp.concatenate([maps[0][None] * pool_domains(frame, scene.depth, r), maps[1:]])
+        # Materialised: fused into the product and the concatenation, XLA recomputes the
+        # domains per output element (measured 1.8 ms of 6 at R = 256; 0.4 ms computed once).
+        domains = materialized(lambda f, d: pool_domains(f, d, r), valid, frame, scene.depth)
+        maps = jnp.concatenate([maps[0][None] * domains, maps[1:]])
     pixel_area = grid.spacing(r) ** 2
     return maps, jnp.sum(flux) * pixel_area, jnp.sum(maps, axis=(1, 2)) * pixel_area
 
