@@ -18,13 +18,14 @@ from PIL import Image
 
 pytest.importorskip("aiohttp")
 
+import jax.numpy as jnp  # noqa: E402
 import jaxcaustics as jc  # noqa: E402
 from render.viewer import Renderer, TopDownRenderer, make_renderer  # noqa: E402
 from render.viewer.renderer import RENDERERS  # noqa: E402
 from render.viewer.messages import MessageError, parse  # noqa: E402
 from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer, ViewerError  # noqa: E402
-from viewer_support import Page, ServerThread, fake_fitter  # noqa: E402
+from viewer_support import Page, ServerThread, fake_current, fake_fitter, png_pixels  # noqa: E402
 
 FRAME = 128
 WATER = 32
@@ -396,10 +397,81 @@ def test_fit_streams_progress_and_result(server):
             assert (await page.json("fit_started"))["mode"] == "freeform"
             p0, p1 = await page.json("fit_progress"), await page.json("fit_progress")
             assert (p0["loss"], p1["loss"]) == (0.5, 0.1)
+            assert "image" not in p0  # the current caustic travels as it is
+            np.testing.assert_array_equal(png_pixels(p1["image"]), np.round(fake_current() / 2 * 255))
             done = await page.json("fit_done")
             assert done["shape"] == [30, 30]  # the centred square of the 40×30 image
             assert done["history"] == [1.0, 0.5, 0.1] and done["n_drops"] == 3
     run(go())
+
+
+def test_freeform_fit_streams_the_current_caustic_of_its_heights(monkeypatch):
+    """The real fit panel (`run_fit`, tiny): each progress message's current caustic is the
+    forward model (`inverse`'s floor caustics) at the heights the fit had reached then."""
+    import functools
+
+    import inverse
+    from inverse.model import caustics
+    from render.viewer.fitting import caustic_png, run_fit
+
+    heights = []
+    real = inverse.fit_heightfield
+
+    def recording(*args, **kwargs):
+        fit = real(*args, **kwargs)
+        heights.append(fit.height)
+        return fit
+
+    monkeypatch.setattr(inverse, "fit_heightfield", recording)
+    fitter = functools.partial(run_fit, iterations=6, chunk=3, preview_seconds=0.0)
+    viewer = Viewer(TopDownRenderer(32), Pool(16), port=0, fitter=fitter, fit_resolution=8, warm_up=False)
+    target = np.zeros((8, 8))
+    target[2:5, 3:7] = 1.0
+    image = "data:image/png;base64," + caustic_png(target * 2)
+
+    async def go(port):
+        async with Page(port) as page:
+            await page.send({"type": "fit", "image": image, "mode": "freeform"})
+            await page.json("fit_started")
+            shown = [(await page.json("fit_progress", timeout=60))["image"] for _ in range(2)]
+            done = await page.json("fit_done", timeout=60)
+            return shown, done
+
+    with ServerThread(viewer) as s:
+        shown, done = run(go(s.port))
+    assert len(heights) == 2 and not np.allclose(heights[0], heights[1])
+    for png, h in zip(shown, heights):
+        forward = np.asarray(caustics(jnp.asarray(h), inverse.Optics(), 8))
+        np.testing.assert_array_equal(png_pixels(png), png_pixels(caustic_png(forward)))
+    assert png_pixels(shown[0]).std() > 0  # not a blank picture
+    assert done["image"] == shown[-1]
+
+
+def test_drop_fit_previews_are_the_forward_model_at_the_callbacks_drops(monkeypatch):
+    """A drop fit whose callback gives its current drops (`theta`), not an image: the
+    preview is `inverse.render_drops` there; previews are throttled, the last one comes."""
+    import inverse
+    from render.viewer import fitting
+
+    thetas = [np.array([[0.1, -0.2, 0.3, 0.02]]), np.array([[0.2, -0.1, 0.25, 0.03]])]
+
+    class Fit:
+        theta, loss, history = thetas[-1], 0.1, np.array([1.0, 0.1])
+        image = target = np.ones((8, 8))
+
+    def fake_fit_drops(target, n_drops, *, steps, resolution, size, callback):
+        for k, theta in enumerate(thetas):
+            callback({"stage": k, "losses": [0.5 / (k + 1), 0.7], "seconds": 0.0, "theta": theta})
+        return Fit()
+
+    monkeypatch.setattr(inverse, "fit_drops", fake_fit_drops)
+    sent = []
+    fitting.run_fit(np.ones((8, 8)), mode="drops", n_drops=1, steps=4, resolution=8, progress=sent.append)
+    assert [m["loss"] for m in sent] == [0.5, 0.25]
+    forward = np.asarray(inverse.render_drops(thetas[0], 8, 4, None, inverse.Optics(), 8))
+    np.testing.assert_array_equal(png_pixels(sent[0]["image"]), png_pixels(fitting.caustic_png(forward)))
+    assert png_pixels(sent[0]["image"]).std() > 0
+    assert "image" not in sent[1]  # within PREVIEW_SECONDS of the first
 
 
 def test_port_in_use_is_a_clear_error_and_stop_releases_the_port():

@@ -7,6 +7,7 @@ clicked point (and not far from it), and takes a screenshot of the page (kept wh
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import shutil
@@ -22,7 +23,7 @@ pytest.importorskip("aiohttp")
 from render.viewer import TopDownRenderer  # noqa: E402
 from render.viewer.pool import Pool  # noqa: E402
 from render.viewer.server import Viewer  # noqa: E402
-from viewer_support import ServerThread, fake_fitter  # noqa: E402
+from viewer_support import ServerThread, fake_current, fake_fitter  # noqa: E402
 
 #: Where the screenshot is kept (`None`: the test's temporary folder, so that a test run never
 #: touches the tracked `docs/viewer.png`).
@@ -48,7 +49,8 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
     executable = _browser()
     if executable is None:
         pytest.skip("no Chromium executable found (apt-get install chromium; or set CHROMIUM)")
-    viewer = Viewer(TopDownRenderer(FRAME), Pool(64), port=0, fitter=fake_fitter)
+    # The stand-in fit pauses after its current-caustic preview, so the page shows it mid-fit.
+    viewer = Viewer(TopDownRenderer(FRAME), Pool(64), port=0, fitter=functools.partial(fake_fitter, pause=3.0))
     with ServerThread(viewer) as server, sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
         try:
@@ -129,8 +131,19 @@ def test_page_in_chromium_click_makes_waves(tmp_path):
             page.set_input_files("#fit-file", str(target))
             page.wait_for_function("!document.getElementById('fit-start').disabled")
             page.click("#fit-start")
+            # Mid-fit: the current caustic (the stand-in's ramp, dark left, bright right)
+            # appears beside the target while the fit still runs.
+            page.wait_for_function("document.getElementById('fit-current').naturalWidth === 8", timeout=30000)
+            assert not page.text_content("#fit-status").startswith("done")
+            assert page.get_attribute("#fit-target", "src").startswith("data:")
+            ramp = page.evaluate("""() => { const im = document.getElementById('fit-current');
+                const c = document.createElement('canvas'); c.width = 8; c.height = 8;
+                const g = c.getContext('2d'); g.drawImage(im, 0, 0);
+                const d = g.getImageData(0, 0, 8, 8).data; const row = [];
+                for (let j = 0; j < 8; j++) row.push(d[4 * (3 * 8 + j)]); return row; }""")
+            np.testing.assert_allclose(ramp, np.round(fake_current()[3] / 2 * 255), atol=1)
             page.wait_for_function("document.getElementById('fit-status').textContent.startsWith('done')",
-                                   timeout=10000)
+                                   timeout=30000)
             assert page.get_attribute("#fit-current", "src").startswith("data:image/png;base64,")
             curve = page.evaluate("""() => { const c = document.getElementById('loss');
                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;

@@ -106,13 +106,28 @@ def rss_bytes() -> int:
     raise OSError("no VmRSS in /proc/self/status")
 
 
-def fake_fitter(target, *, mode, n_drops, steps, resolution, progress):
+def fake_fitter(target, *, mode, n_drops, steps, resolution, progress, pause=0.0):
     """Stands in for `render.viewer.fitting.run_fit` (a real fit compiles for minutes on
-    CPU): the same messages, two progress stages and a result."""
+    CPU): the same messages, two progress stages (the second with a current caustic, a
+    horizontal ramp) and, `pause` seconds later, a result."""
     from render.viewer.fitting import caustic_png
 
     progress({"stage": 0, "loss": 0.5, "seconds": 0.01})
-    progress({"stage": 1, "loss": 0.1, "seconds": 0.01})
+    progress({"stage": 1, "loss": 0.1, "seconds": 0.01, "image": caustic_png(fake_current())})
+    time.sleep(pause)
     return {"mode": mode, "loss": 0.1, "history": [1.0, 0.5, 0.1],
             "image": caustic_png(np.ones((8, 8))), "target": caustic_png(target),
             "shape": list(target.shape), "n_drops": n_drops}
+
+
+def fake_current() -> np.ndarray:
+    """The stand-in fit's current caustic: `(8, 8)`, a ramp from 0 to 2 along x."""
+    return np.tile(np.linspace(0.0, 2.0, 8), (8, 1))
+
+
+def png_pixels(data: str) -> np.ndarray:
+    """A base64 PNG (as the fit messages carry) as an array (grey: `(H, W)`)."""
+    import base64
+
+    with Image.open(io.BytesIO(base64.b64decode(data))) as im:
+        return np.asarray(im)

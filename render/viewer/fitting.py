@@ -1,12 +1,29 @@
-"""The viewer's fit panel: `inverse.fit_drops` / `inverse.fit_heightfield` on a dropped image."""
+"""The viewer's fit panel: `inverse.fit_drops` / `inverse.fit_heightfield` on a dropped image,
+with the current caustic streamed beside the target while the fit runs.
+
+Only public `inverse` functions are used. The current caustic of a drop fit is the one its
+callback offers (`info["image"]`), else the forward model `inverse.render_drops` at the
+callback's current drops (`info["theta"]`). The freeform fit's callback carries no heights,
+so the panel runs `inverse.fit_heightfield` itself in pieces — its coarse-to-fine stages
+(`default_sizes`, the learning rates of its default schedule), each cut into runs of
+`chunk` Adam iterations that start from the heights the last one reached (Adam's moments
+restart with each run) — and shows the caustic `fit.image` of every piece.
+"""
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import numpy as np
 
 from .frames import png_base64
+
+PREVIEW_SECONDS = 0.5
+"""Least time from one current-caustic preview of a fit to the next."""
+
+FREEFORM_CHUNK = 50
+"""Adam iterations per piece of the viewer's freeform fit (one preview each)."""
 
 
 def caustic_png(image: np.ndarray) -> str:
@@ -14,37 +31,88 @@ def caustic_png(image: np.ndarray) -> str:
     return png_base64(np.asarray(image, np.float64) / 2.0)
 
 
+class _Throttle:
+    """`ready()` is true when `seconds` have passed since the last `sent()` (or `force`)."""
+
+    def __init__(self, seconds: float):
+        self.seconds, self.last = float(seconds), -np.inf
+
+    def ready(self, force: bool = False) -> bool:
+        return force or time.monotonic() - self.last >= self.seconds
+
+    def sent(self) -> None:
+        self.last = time.monotonic()
+
+
 def run_fit(target: np.ndarray, *, mode: str, n_drops: int = 3, steps: int = 20,
-            resolution: int = 32, progress: Callable[[dict], None] = lambda info: None) -> dict:
+            resolution: int = 32, progress: Callable[[dict], None] = lambda info: None,
+            preview_seconds: float = PREVIEW_SECONDS, iterations: int = 200,
+            chunk: int = FREEFORM_CHUNK) -> dict:
     """Fit `target` (`(H, H)` luminance) and return the page's `fit_done` fields.
 
     `mode`: `"drops"` (`inverse.fit_drops` with `n_drops` drops and `steps` water updates) or
-    `"freeform"` (`inverse.fit_heightfield`). `progress(info)` receives, after each stage of
-    the fit, `{"stage", "loss", "seconds"}` (and `"image"`, a base64 PNG, where the fit's
-    callback offers the current caustic as `info["image"]`).
+    `"freeform"` (`inverse.fit_heightfield`'s stages, `iterations` per stage, in pieces of
+    `chunk`; see the module docstring). `progress(info)` receives, as the fit goes,
+    `{"stage", "loss", "seconds"}` and, once `preview_seconds` have passed since the last
+    one (and after the freeform fit's last piece), `"image"`: the current caustic, a base64
+    PNG (`caustic_png`) of the fit's forward model at its current parameters. The final
+    caustic also comes in the result (`"image"`).
     """
     import inverse
 
-    def callback(info: dict) -> None:
-        loss = info.get("loss")
-        if loss is None and info.get("losses"):
-            loss = float(np.nanmin(np.asarray(info["losses"], np.float64)))
-        msg = {"stage": int(info.get("stage", 0)), "loss": float(loss) if loss is not None else None,
-               "seconds": float(info.get("seconds", 0.0))}
-        if "image" in info:
-            msg["image"] = caustic_png(info["image"])
-        progress(msg)
-
+    throttle = _Throttle(preview_seconds)
+    started = time.perf_counter()
     if mode == "drops":
+        def callback(info: dict) -> None:
+            loss = info.get("loss")
+            if loss is None and info.get("losses"):
+                loss = float(np.nanmin(np.asarray(info["losses"], np.float64)))
+            msg = {"stage": int(info.get("stage", 0)), "loss": float(loss) if loss is not None else None,
+                   "seconds": float(info.get("seconds", 0.0))}
+            if ("image" in info or "theta" in info) and throttle.ready():
+                image = info.get("image")
+                if image is None:
+                    image = inverse.render_drops(np.asarray(info["theta"]), resolution, steps, None,
+                                                 inverse.Optics(), resolution)
+                msg["image"] = caustic_png(np.asarray(image))
+                throttle.sent()
+            progress(msg)
+
         fit = inverse.fit_drops(target, n_drops, steps=steps, resolution=resolution,
                                 size=resolution, callback=callback)
         extra = {"drops": np.asarray(fit.theta).tolist()}
+        history = np.asarray(fit.history, np.float64)
     elif mode == "freeform":
-        fit = inverse.fit_heightfield(target, resolution=resolution, callback=callback)
+        fit, history = _freeform(inverse, target, resolution, iterations, chunk, progress, throttle, started)
         extra = {}
     else:
         raise ValueError(f"fit mode must be 'drops' or 'freeform', got {mode!r}")
-    history = np.asarray(fit.history, np.float64)
     return {"mode": mode, "loss": float(fit.loss),
             "history": [float(v) for v in history[np.isfinite(history)]],
             "image": caustic_png(fit.image), "target": caustic_png(fit.target), **extra}
+
+
+def _freeform(inverse, target, resolution: int, iterations: int, chunk: int, progress, throttle,
+              started):
+    """`fit_heightfield`'s default stages run in pieces of `chunk` iterations (see the module
+    docstring): `(last fit, loss history)`."""
+    from inverse.freeform import default_sizes
+
+    prepared = inverse.prepare_target(target, resolution)
+    sizes = default_sizes(resolution)
+    # fit_heightfield's default learning rates: 0.05 on the coarsest grid down to 0.005.
+    rates = [0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes))]
+    pieces = [(k, n, rate, min(chunk, iterations - done))
+              for k, (n, rate) in enumerate(zip(sizes, rates)) for done in range(0, iterations, chunk)]
+    height, fit, history = None, None, []
+    for p, (k, n, rate, its) in enumerate(pieces):
+        fit = inverse.fit_heightfield(prepared, resolution=n, sizes=(n,), iterations=its,
+                                      learning_rate=rate, init=height)
+        height = fit.height
+        history.append(np.asarray(fit.history, np.float64))
+        msg = {"stage": k, "loss": float(fit.loss), "seconds": time.perf_counter() - started}
+        if throttle.ready(force=p == len(pieces) - 1):
+            msg["image"] = caustic_png(fit.image)
+            throttle.sent()
+        progress(msg)
+    return fit, np.concatenate(history)

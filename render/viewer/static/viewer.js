@@ -69,6 +69,7 @@ function onJSON(msg) {
     case "fit_started":
       fitLosses = [];
       drawLoss();
+      $("fit-current").removeAttribute("src"); // the new fit's caustics replace the last fit's
       $("fit-status").textContent = `fitting (${msg.mode})…`;
       break;
     case "fit_progress":
