@@ -38,7 +38,9 @@ BUDGET_S, QUICK_BUDGET_S = 1.5, 0.3
 COMPARE = 4
 """Box-downsampling factor of the maps compared with the photon reference."""
 NAIVE_STEPS = (8, 16, 50, 100)
-REFINED = ((2, 1), (4, 2), (8, 4), (16, 4))
+REFINED = ((2, 1), (4, 2), (6, 2), (8, 1), (8, 2), (8, 4), (16, 4))
+NAIVE_REFERENCE = 50
+"""The paper's march: the refined marches are compared with it at equal error."""
 
 
 def _timeit(fn, budget, min_reps=3, max_reps=30):
@@ -50,6 +52,23 @@ def _timeit(fn, budget, min_reps=3, max_reps=30):
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def _timeit_together(fns: dict, budget, min_reps=5, max_reps=40):
+    """Median wall time of each callable, timed round-robin (one call of each per round) so
+    that a machine whose speed drifts slows them all alike; compile (first call) apart."""
+    for fn in fns.values():
+        fn()
+    times = {k: [] for k in fns}
+    start = time.perf_counter()
+    rounds = 0
+    while rounds < max_reps and (rounds < min_reps or time.perf_counter() - start < budget * len(fns)):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+        rounds += 1
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def _ready(x):
@@ -84,21 +103,22 @@ def main(args) -> int:
     scene, pool = to32(scene), to32(pool)
     env = _ready(_environment_jit(scene, light, ior, resolution=r))
 
-    def run(sc, method="exact", environment=None, steps=8, refine=4, height=h):
+    def run(sc, method="exact", environment=None, steps=8, refine=2, height=h):
         return _caustic_map_jit(height, sc, light, ior, environment, resolution=r, fresnel=True,
                                 method=method, steps=steps, refine=refine)[0]
 
-    rows = {}
-    t_floor = _timeit(lambda: _ready(floor._floor_caustics_jit(h, jnp.asarray(1.0, dtype), ior, light, resolution=r,
-                                                               samples=1, fresnel=True, method="box")), budget)
-    rows["floor_caustics (flat floor)"] = t_floor
-    rows["caustic_map exact, bare pool"] = _timeit(lambda: _ready(run(pool)), budget)
-    rows["caustic_map exact, default scene"] = _timeit(lambda: _ready(run(scene)), budget)
-    rows["march naive 50 steps (env reused)"] = _timeit(lambda: _ready(run(scene, "march", env, 50, 0)), budget)
-    rows["march refined 8+4 (env reused)"] = _timeit(lambda: _ready(run(scene, "march", env, 8, 4)), budget)
-    rows["march refined 2+1 (env reused)"] = _timeit(lambda: _ready(run(scene, "march", env, 2, 1)), budget)
-    rows["march refined 8+4, env every frame"] = _timeit(lambda: _ready(run(scene, "march", None, 8, 4)), budget)
-    rows["environment_map (once)"] = _timeit(lambda: _ready(_environment_jit(scene, light, ior, resolution=r)), budget)
+    rows = _timeit_together({
+        "floor_caustics (flat floor)": lambda: _ready(floor._floor_caustics_jit(
+            h, jnp.asarray(1.0, dtype), ior, light, resolution=r, samples=1, fresnel=True, method="box")),
+        "caustic_map exact, bare pool": lambda: _ready(run(pool)),
+        "caustic_map exact, default scene": lambda: _ready(run(scene)),
+        f"march naive {NAIVE_REFERENCE} steps (env reused)": lambda: _ready(run(scene, "march", env, NAIVE_REFERENCE, 0)),
+        "march refined 8+2 (env reused)": lambda: _ready(run(scene, "march", env, 8, 2)),
+        "march refined 2+1 (env reused)": lambda: _ready(run(scene, "march", env, 2, 1)),
+        "march refined 8+2, env every frame": lambda: _ready(run(scene, "march", None, 8, 2)),
+        "environment_map (once)": lambda: _ready(_environment_jit(scene, light, ior, resolution=r)),
+    }, budget)
+    t_floor = rows["floor_caustics (flat floor)"]
     grad = jax.jit(jax.grad(lambda hh: jnp.sum(run(scene, height=hh) ** 2)))
     t_grad = _timeit(lambda: _ready(grad(h)), budget)
     rows["gradient of exact (reverse, heights)"] = t_grad
@@ -112,7 +132,7 @@ def main(args) -> int:
     maps = {
         "exact": run(scene),
         "march naive 50": run(scene, "march", env, 50, 0),
-        "march refined 8+4": run(scene, "march", env, 8, 4),
+        "march refined 8+2": run(scene, "march", env, 8, 2),
         "march refined 2+1": run(scene, "march", env, 2, 1),
     }
     photons = QUICK_PHOTONS if quick else PHOTONS
@@ -171,10 +191,27 @@ def main(args) -> int:
             label = f"naive {steps}" if refine == 0 else f"refined {steps}+{refine}"
             steps_rows.append(dict(march=label, samples=steps + refine, env_resolution=er, error=err, ms=1e3 * t))
             print(f"{label:18s} {steps + refine:8d} {er:6d} {err:9.3%} {1e3 * t:8.2f}")
+    # Fewest samples of a refined march at the naive 50-step march's error or below.
+    equal = {}
+    for er in (r, 4 * r):
+        naive = next(row for row in steps_rows if row["env_resolution"] == er and row["march"] == f"naive {NAIVE_REFERENCE}")
+        ok = [row for row in steps_rows if row["env_resolution"] == er and row["march"].startswith("refined")
+              and row["error"] <= naive["error"]]
+        best = min(ok, key=lambda row: row["samples"]) if ok else None
+        equal[str(er)] = dict(naive_error=naive["error"], refined=best and best["march"],
+                              refined_error=best and best["error"],
+                              fewer=best and NAIVE_REFERENCE / best["samples"])
+        if best:
+            print(f"env R {er}: {best['march']} ({best['samples']} samples, {best['error']:.3%}) at or below "
+                  f"naive {NAIVE_REFERENCE} ({naive['error']:.3%}): {NAIVE_REFERENCE / best['samples']:.1f}x fewer samples")
+        else:
+            print(f"env R {er}: no refined march at or below naive {NAIVE_REFERENCE} ({naive['error']:.3%})")
 
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "scene.json", dict(size=n, resolution=r, dtype="float32", times_s=rows,
                                         errors_vs_reference=errors, march_steps=steps_rows,
+                                        march_equal_error=equal,
+                                        general_over_floor=rows["caustic_map exact, default scene"] / t_floor,
                                         photons_per_pixel=photons, compare_downsample=COMPARE))
     print(f"\nwrote {out / 'scene.json'}")
     return 0

@@ -202,7 +202,7 @@ def _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environ
 
 def caustic_map(height, scene, *, light_dir=None, ior=DEFAULT_IOR, resolution: int | None = None,
                 method: str = "exact", fresnel: bool = True, environment: EnvironmentMap | None = None,
-                steps: int = 8, refine: int = 4):
+                steps: int = 8, refine: int = 2):
     """Light-space caustic maps of every receiver of `scene` (see the module docstring).
 
     **Arguments:**
@@ -213,8 +213,9 @@ def caustic_map(height, scene, *, light_dir=None, ior=DEFAULT_IOR, resolution: i
     - `ior`: water's index of refraction, or `(3,)` for one map per colour channel.
     - `resolution`: static R of each `(R, R)` light map over `u, v ∈ [−1, 1]`; default N.
     - `method`: static, `"exact"` (exact ray–scene intersection) or `"march"` (march against
-      the `environment` map: `steps` coarse steps, then `refine` safeguarded secant steps;
-      `steps=50, refine=0` is the paper's fixed-step march).
+      the `environment` map: `steps` coarse samples over the objects' depth range, then
+      `refine` safeguarded secant steps, `scene.march`; `steps=50, refine=0` is the paper's
+      fixed-step march; the default 8 + 2 is as accurate as it on the default scene).
     - `fresnel`: static, include Fresnel transmittance (relative to flat water).
     - `environment`: an `environment_map(scene, R_env, ior=ior)` to reuse across frames
       (`method="march"`; any resolution, finer resolves receiver edges better; computed per
@@ -243,7 +244,7 @@ def caustic_flux(height, scene, **kwargs):
     method = kwargs.pop("method", "exact")
     fresnel = kwargs.pop("fresnel", True)
     environment = kwargs.pop("environment", None)
-    steps, refine = kwargs.pop("steps", 8), kwargs.pop("refine", 4)
+    steps, refine = kwargs.pop("steps", 8), kwargs.pop("refine", 2)
     if kwargs:
         raise TypeError(f"unexpected arguments {sorted(kwargs)}")
     h, light, i, r = _prepare(height, scene, light_dir, ior, resolution, method, fresnel, environment,

@@ -2,13 +2,21 @@
 
 A refracted ray `q(s) = corner + s·t` is under the scene's first surface once its light-space
 depth exceeds the environment map's: `f(s) = d(q(s)) − D(u(q(s)), v(q(s))) ≥ 0`, with `D` the
-`EnvironmentMap.depth` interpolated bilinearly. The ray's span down to the scene's lowest
-point is sampled in `steps` equal steps to the first sample with `f ≥ 0`:
+`EnvironmentMap.depth` interpolated bilinearly. The ray's span `[0, s_max]` down to the
+scene's lowest point is sampled to the first sample with `f ≥ 0`:
 
-- `refine = 0`: that sample is the hit (Renou's / the paper's fixed-step march: 50 steps);
-- `refine > 0`: the bracket between it and the sample before is refined by `refine`
-  safeguarded secant steps (regula falsi; bisection where a secant step leaves the bracket),
-  and the root gets one Newton step with live gradients (its implicit derivative).
+- `refine = 0`: `steps` equal steps, and that sample is the hit (Renou's / the paper's
+  fixed-step march: 50 steps);
+- `refine > 0`: bracketing, then `refine` safeguarded secant steps (regula falsi; bisection
+  where a secant step leaves the bracket) in the bracket between that sample and the one
+  before, and the root gets one Newton step with live gradients (its implicit derivative).
+  The pool's depth is continuous over light space (every light line meets the convex box
+  once), so over the pool alone a secant search from any bracket converges; only the objects
+  (spheres, meshes) make the silhouettes that a coarse step can jump. The coarse samples
+  therefore cover the objects' range of light-space depths in the environment map
+  (`steps − 1` samples, from its shallowest to its deepest object texel), and one last
+  sample the rest of the span (`s_max`). On the default scene this range is 0–0.38 of the
+  1.03 deep span: 8 + 2 samples match the naive 50-step march's error.
 
 The receiver is the environment map's at the hit's nearest texel. Under flat water a ray runs
 along its light line, so `(u, v)` is its corner's exactly, as with exact intersection.
