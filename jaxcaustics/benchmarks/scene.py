@@ -3,7 +3,7 @@
 On the default scene (the paper's pool and ball, sun from an angle) with `N²` water and
 `R²` light maps (256/256; `--quick` 64/64), float32, 2 CPU cores here:
 
-- median time per frame after jit (compile apart) of `scene.caustic_map` — exact
+- least time per frame after jit (compile apart; round-robin, see `_timeit_together`) of `scene.caustic_map` — exact
   intersection; the march against a precomputed environment map, the paper's fixed 50 steps
   and the refined coarse-steps + secant march; the march rebuilding its environment map every
   frame — beside the flat-floor path `floor_caustics` and `caustic_map` on the bare pool
@@ -24,7 +24,6 @@ Writes `<out>/scene.json`; prints the tables. `main(args)` reads `args.quick` an
 
 from __future__ import annotations
 
-import statistics
 import time
 from pathlib import Path
 
@@ -51,12 +50,13 @@ def _timeit(fn, budget, min_reps=3, max_reps=30):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return min(times)
 
 
 def _timeit_together(fns: dict, budget, min_reps=5, max_reps=40):
-    """Median wall time of each callable, timed round-robin (one call of each per round) so
-    that a machine whose speed drifts slows them all alike; compile (first call) apart."""
+    """Least wall time of each callable (as diffrax's benchmarks: the least disturbed run on a
+    shared, loaded machine), timed round-robin (one call of each per round) so that a
+    machine whose speed drifts slows them all alike; compile (first call) apart."""
     for fn in fns.values():
         fn()
     times = {k: [] for k in fns}
@@ -68,7 +68,7 @@ def _timeit_together(fns: dict, budget, min_reps=5, max_reps=40):
             fn()
             times[k].append(time.perf_counter() - t0)
         rounds += 1
-    return {k: statistics.median(v) for k, v in times.items()}
+    return {k: min(v) for k, v in times.items()}
 
 
 def _ready(x):
@@ -112,6 +112,9 @@ def main(args) -> int:
             h, jnp.asarray(1.0, dtype), ior, light, resolution=r, samples=1, fresnel=True, method="box")),
         "caustic_map exact, bare pool": lambda: _ready(run(pool)),
         "caustic_map exact, default scene": lambda: _ready(run(scene)),
+    }, budget)
+    # Apart: a call right after a much heavier one measured up to 1.5x slower here.
+    rows |= _timeit_together({
         f"march naive {NAIVE_REFERENCE} steps (env reused)": lambda: _ready(run(scene, "march", env, NAIVE_REFERENCE, 0)),
         "march refined 8+2 (env reused)": lambda: _ready(run(scene, "march", env, 8, 2)),
         "march refined 2+1 (env reused)": lambda: _ready(run(scene, "march", env, 2, 1)),
