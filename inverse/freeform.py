@@ -23,6 +23,7 @@ progress can be shown between chunks.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable
 
@@ -260,6 +261,14 @@ def _chunks(iterations: int, most: int = 50) -> tuple:
     return (size,) * (iterations // size)
 
 
+def _current(plan: _Plan, u, hyper, size: int):
+    """`(surface (N, N), caustic (size, size))` of batch entry 0 at parameters `u` `(B, N, N)`."""
+    cfg = core.Config(size, 1, plan.method, plan.levels, plan.water_steps)
+    h0 = core.design(u[0], hyper, cfg)
+    s, img = core.render_jit(h0, plan.optics, hyper, cfg)
+    return np.asarray(s, np.float64), np.asarray(img, np.float64)
+
+
 def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=None,
         callback=None, verbose=False, time_stages=False):
     """The coarse-to-fine stages on a batch of prepared targets `(B, R, R)` (mean 1).
@@ -296,7 +305,8 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
             done += piece
             if progress is not None:
                 progress({"stage": k, "size": size, "done": done, "total": total_its,
-                          "loss": float(np.mean(losses[:, -1]))})
+                          "loss": float(np.mean(losses[:, -1])),
+                          "current": functools.partial(_current, plan, states[0], hyper, size)})
         seconds = time.perf_counter() - t0
         per_it.append(seconds / it)
         losses = np.concatenate(stage_losses, axis=1)
@@ -404,7 +414,8 @@ def fit_heightfield(
     - `water_steps`: `> 0` fits the initial heights of a run of that many updates of `water`
       (`WaterParams`, default the paper's) starting at rest; the caustic is the run's.
     - `callback(dict)` after each stage; `progress(dict)` after each chunk of iterations
-      (`{"stage", "size", "done", "total", "loss"}`); `verbose` prints each stage.
+      (`{"stage", "size", "done", "total", "loss", "current"}`, where `current()` renders
+      the surface and caustic reached so far, on demand); `verbose` prints each stage.
     - `time_stages`: compile each stage's chunk first and time the warm runs (benchmarks).
 
     **Returns:** a `HeightfieldFit`.

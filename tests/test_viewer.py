@@ -407,23 +407,25 @@ def test_fit_streams_progress_and_result(server):
 
 def test_freeform_fit_streams_the_current_caustic_of_its_heights(monkeypatch):
     """The real fit panel (`run_fit`, tiny): each progress message's current caustic is the
-    forward model (`inverse`'s floor caustics) at the heights the fit had reached then."""
+    forward model (`inverse`'s floor caustics) at the surface the fit had reached then."""
     import functools
 
-    import inverse
+    import inverse.freeform as freeform
+    from inverse import Optics
     from inverse.model import caustics
     from render.viewer.fitting import caustic_png, run_fit
 
-    heights = []
-    real = inverse.fit_heightfield
+    surfaces = []
+    real = freeform._current
 
-    def recording(*args, **kwargs):
-        fit = real(*args, **kwargs)
-        heights.append(fit.height)
-        return fit
+    def recording(*args):
+        surface, image = real(*args)
+        surfaces.append(surface)
+        return surface, image
 
-    monkeypatch.setattr(inverse, "fit_heightfield", recording)
-    fitter = functools.partial(run_fit, iterations=6, chunk=3, preview_seconds=0.0)
+    monkeypatch.setattr(freeform, "_current", recording)
+    # 100 iterations run as two chunks of 50: two previews
+    fitter = functools.partial(run_fit, iterations=100, preview_seconds=0.0)
     viewer = Viewer(TopDownRenderer(32), Pool(16), port=0, fitter=fitter, fit_resolution=8, warm_up=False)
     target = np.zeros((8, 8))
     target[2:5, 3:7] = 1.0
@@ -439,9 +441,9 @@ def test_freeform_fit_streams_the_current_caustic_of_its_heights(monkeypatch):
 
     with ServerThread(viewer) as s:
         shown, done = run(go(s.port))
-    assert len(heights) == 2 and not np.allclose(heights[0], heights[1])
-    for png, h in zip(shown, heights):
-        forward = np.asarray(caustics(jnp.asarray(h), inverse.Optics(), 8))
+    assert len(surfaces) == 2 and not np.allclose(surfaces[0], surfaces[1])
+    for png, h in zip(shown, surfaces):
+        forward = np.asarray(caustics(jnp.asarray(h), Optics(), 8))
         np.testing.assert_array_equal(png_pixels(png), png_pixels(caustic_png(forward)))
     assert png_pixels(shown[0]).std() > 0  # not a blank picture
     assert done["image"] == shown[-1]

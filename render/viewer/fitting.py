@@ -3,11 +3,9 @@ with the current caustic streamed beside the target while the fit runs.
 
 Only public `inverse` functions are used. The current caustic of a drop fit is the one its
 callback offers (`info["image"]`), else the forward model `inverse.render_drops` at the
-callback's current drops (`info["theta"]`). The freeform fit's callback carries no heights,
-so the panel runs `inverse.fit_heightfield` itself in pieces — its coarse-to-fine stages
-(`default_sizes`, the learning rates of its default schedule), each cut into runs of
-`chunk` Adam iterations that start from the heights the last one reached (Adam's moments
-restart with each run) — and shows the caustic `fit.image` of every piece.
+callback's current drops (`info["theta"]`); that of a freeform fit is rendered on demand by
+`inverse.fit_heightfield`'s progress callback (`info["current"]()`) after a chunk of its
+iterations.
 """
 
 from __future__ import annotations
@@ -21,9 +19,6 @@ from .frames import png_base64
 
 PREVIEW_SECONDS = 0.5
 """Least time from one current-caustic preview of a fit to the next."""
-
-FREEFORM_CHUNK = 50
-"""Adam iterations per piece of the viewer's freeform fit (one preview each)."""
 
 
 def caustic_png(image: np.ndarray) -> str:
@@ -46,13 +41,11 @@ class _Throttle:
 
 def run_fit(target: np.ndarray, *, mode: str, n_drops: int = 3, steps: int = 20,
             resolution: int = 32, progress: Callable[[dict], None] = lambda info: None,
-            preview_seconds: float = PREVIEW_SECONDS, iterations: int = 200,
-            chunk: int = FREEFORM_CHUNK) -> dict:
+            preview_seconds: float = PREVIEW_SECONDS, iterations: int = 200) -> dict:
     """Fit `target` (`(H, H)` luminance) and return the page's `fit_done` fields.
 
     `mode`: `"drops"` (`inverse.fit_drops` with `n_drops` drops and `steps` water updates) or
-    `"freeform"` (`inverse.fit_heightfield`'s stages, `iterations` per stage, in pieces of
-    `chunk`; see the module docstring). `progress(info)` receives, as the fit goes,
+    `"freeform"` (`inverse.fit_heightfield` with its defaults, `iterations` per stage). `progress(info)` receives, as the fit goes,
     `{"stage", "loss", "seconds"}` and, once `preview_seconds` have passed since the last
     one (and after the freeform fit's last piece), `"image"`: the current caustic, a base64
     PNG (`caustic_png`) of the fit's forward model at its current parameters. The final
@@ -83,8 +76,8 @@ def run_fit(target: np.ndarray, *, mode: str, n_drops: int = 3, steps: int = 20,
         extra = {"drops": np.asarray(fit.theta).tolist()}
         history = np.asarray(fit.history, np.float64)
     elif mode == "freeform":
-        fit, history = _freeform(inverse, target, resolution, iterations, chunk, progress, throttle, started)
-        extra = {}
+        fit = _freeform(inverse, target, resolution, iterations, progress, throttle, started)
+        extra, history = {}, np.asarray(fit.history, np.float64)
     else:
         raise ValueError(f"fit mode must be 'drops' or 'freeform', got {mode!r}")
     return {"mode": mode, "loss": float(fit.loss),
@@ -92,27 +85,17 @@ def run_fit(target: np.ndarray, *, mode: str, n_drops: int = 3, steps: int = 20,
             "image": caustic_png(fit.image), "target": caustic_png(fit.target), **extra}
 
 
-def _freeform(inverse, target, resolution: int, iterations: int, chunk: int, progress, throttle,
-              started):
-    """`fit_heightfield`'s default stages run in pieces of `chunk` iterations (see the module
-    docstring): `(last fit, loss history)`."""
-    from inverse.freeform import default_sizes
+def _freeform(inverse, target, resolution: int, iterations: int, progress, throttle, started):
+    """`inverse.fit_heightfield` with its defaults, `iterations` per stage; after each chunk
+    of its iterations, once the throttle allows, the caustic reached so far (its progress
+    callback's `current()`). Returns the fit."""
 
-    prepared = inverse.prepare_target(target, resolution)
-    sizes = default_sizes(resolution)
-    # fit_heightfield's default learning rates: 0.05 on the coarsest grid down to 0.005.
-    rates = [0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes))]
-    pieces = [(k, n, rate, min(chunk, iterations - done))
-              for k, (n, rate) in enumerate(zip(sizes, rates)) for done in range(0, iterations, chunk)]
-    height, fit, history = None, None, []
-    for p, (k, n, rate, its) in enumerate(pieces):
-        fit = inverse.fit_heightfield(prepared, resolution=n, sizes=(n,), iterations=its,
-                                      learning_rate=rate, init=height)
-        height = fit.height
-        history.append(np.asarray(fit.history, np.float64))
-        msg = {"stage": k, "loss": float(fit.loss), "seconds": time.perf_counter() - started}
-        if throttle.ready(force=p == len(pieces) - 1):
-            msg["image"] = caustic_png(fit.image)
+    def report(info: dict) -> None:
+        msg = {"stage": int(info["stage"]), "loss": float(info["loss"]),
+               "seconds": time.perf_counter() - started}
+        if throttle.ready(force=info["done"] == info["total"]):
+            msg["image"] = caustic_png(info["current"]()[1])
             throttle.sent()
         progress(msg)
-    return fit, np.concatenate(history)
+
+    return inverse.fit_heightfield(target, resolution=resolution, iterations=iterations, progress=report)
