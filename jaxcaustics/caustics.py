@@ -32,9 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
-from ._kernels import cell_area, cell_mean, materialized
+from ._kernels import cell_area, cell_corners, cell_mean, materialized
 from ._splat import splat_cells
 from .footprint import box_splat
+from .triangles import triangle_areas, triangle_splat
 from ._checks import (
     as_float_array,
     check_bool,
@@ -48,17 +49,18 @@ from .scene.intersect import horizontal_plane
 from .surface import check_lit_surface, corner_slopes, normal_components
 
 DEFAULT_LIGHT = (0.0, -1.0, 0.0)
-METHODS = ("box", "points")
+METHODS = ("box", "points", "triangles")
 
 
 def default_samples(n: int, resolution: int, method: str = "points") -> int:
-    """Subdivisions per cell side: 1 for `"box"` (its windows grow with `R/N` instead); for
+    """Subdivisions per cell side: 1 for `"box"` and `"triangles"` (their windows grow with
+    `R/N` instead); for
     `"points"` at least one point per map pixel, with flat water exact where possible:
 
     The smallest multiple of `R / gcd(N, R)` that is `≥ ceil(R / N)` (so `N·samples` is a
     multiple of `R`), unless that exceeds `4·ceil(R / N)`; then `ceil(R / N)`.
     """
-    if method == "box":
+    if method in ("box", "triangles"):
         return 1
     need = -(-resolution // n)
     lattice = resolution // math.gcd(n, resolution)
@@ -111,6 +113,34 @@ def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
     return px, pz, trans, jnp.where(hits, trans, 0.0), entry
 
 
+def _triangle_fields(height, depth, ior, light, resolution: int, fresnel: bool):
+    """Per corner: floor hits and entry points in pixel units, transmittance, landing weight."""
+    (fx, fz), (ex, ez), trans, hits = _refract_corners(height, depth, ior, light, fresnel)
+    pixel = grid.spacing(resolution)
+    to_pixels = lambda a: (a + 1.0) / pixel - 0.5  # noqa: E731
+    return tuple(map(to_pixels, (fx, fz, ex, ez))) + (trans, jnp.where(hits, trans, 0.0))
+
+
+def _triangle_map(height, depth, ior, light, valid, resolution: int, samples: int, fresnel: bool):
+    """`"triangles"`: each (sub)cell's two triangles carry the flux entering through their
+    water triangles (entry area × mean transmittance of their corners) onto their exact floor
+    triangles. Returns the map and the transmitted flux in pixel areas."""
+    fields = lambda h, d, i, l: _triangle_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
+    px, pz, ex, ez, trans, landing = (
+        _subdivide(a, samples) for a in materialized(fields, valid, height, depth, ior, light)
+    )
+    # Back-facing (self-shadowed) entry triangles carry nothing.
+    entry = jnp.maximum(triangle_areas(*cell_corners(ex), *cell_corners(ez)), 0.0)
+
+    def per_triangle(c):
+        c00, c01, c10, c11 = cell_corners(c)
+        return jnp.stack([c00 + c01 + c11, c00 + c11 + c10]) / 3.0
+
+    image = triangle_splat(px, pz, entry * per_triangle(landing), resolution,
+                           -(-resolution // (height.shape[-1] * samples)) + 2, valid=valid)
+    return image, jnp.sum(entry * per_triangle(trans))
+
+
 def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool, method: str):
     """Traced core for one scalar `ior`: `(map (R, R), transmitted flux, landed flux)`.
 
@@ -119,9 +149,12 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     light = unit(jnp.asarray(light_dir, height.dtype))
     # True for valid input, and never a constant XLA could fold (not even under an outer jit).
     valid = (depth > 0) & (height[0, 0] == height[0, 0])
+    pixel_area = grid.spacing(resolution) ** 2
+    if method == "triangles":
+        image, transmitted = _triangle_map(height, depth, ior, light, valid, resolution, samples, fresnel)
+        return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
     fields = lambda h, d, i, l: _corner_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
     px, pz, trans, landing, entry = materialized(fields, valid, height, depth, ior, light)
-    pixel_area = grid.spacing(resolution) ** 2
     if method == "box":
         flux = jnp.repeat(jnp.repeat(entry * cell_mean(landing), samples, 0), samples, 1)
         taps = -(-resolution // (height.shape[-1] * samples)) + 2
