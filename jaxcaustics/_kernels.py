@@ -64,3 +64,50 @@ def cell_area(x, z):
     x00, x01, x10, x11 = cell_corners(x)
     z00, z01, z10, z11 = cell_corners(z)
     return 0.5 * ((x11 - x00) * (z10 - z01) - (x10 - x01) * (z11 - z00))
+
+
+_DN_WINDOWS = lax.ScatterDimensionNumbers(
+    update_window_dims=(0, 1), inserted_window_dims=(), scatter_dims_to_operand_dims=(0, 1)
+)
+
+
+def scatter_add_windows(resolution: int, i0, j0, windows):
+    """Add `(taps, taps)` windows into an `(R, R)` map at their top-left pixels `(i0, j0)`.
+
+    **Arguments:** static `resolution` R; `i0, j0`, int32 window origins (any shape `S`, any
+    values: windows lying wholly off the map are dropped, and the caller must zero the
+    window pixels past the map's edge); `windows`, `(taps, taps) + S` (row, column first:
+    the cells' arrays stay contiguous, so that derivatives reduce over the window pixels by
+    elementwise adds).
+
+    **Returns:** the `(R, R)` map. One scatter of whole windows, into a map padded by `taps`
+    on every side (so every window is in bounds) and cropped at the end: on XLA CPU about
+    twice as fast as `taps²` flat scatter-adds into a map that does not fit the cache, whose
+    cost grows with the map's size at a fixed number of cells (measured at 512² → 1536²).
+    """
+    taps = windows.shape[0]
+    r = resolution
+    pad = r + 2 * taps
+    start = jnp.stack([jnp.clip(i0, -taps, r) + taps, jnp.clip(j0, -taps, r) + taps], -1)
+    updates = windows.reshape(taps, taps, -1)
+    image = lax.scatter_add(
+        jnp.zeros((pad, pad), windows.dtype), start.reshape(-1, 2), updates, _DN_WINDOWS,
+        indices_are_sorted=False, unique_indices=False,
+        mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+    return image[taps:taps + r, taps:taps + r]
+
+
+def scatter_add_taps(resolution: int, i0, j0, windows):
+    """`scatter_add_windows` as `taps²` flat scatter-adds, one per window pixel, each of
+    contiguous `S`-shaped values: where the windows are computed by heavy elementwise code,
+    this keeps that code vectorised over the cells (XLA CPU would otherwise transpose it into
+    the window scatter's cell-major layout)."""
+    taps = windows.shape[0]
+    r = resolution
+    image = jnp.zeros((r * r,), windows.dtype)
+    for di in range(taps):
+        for dj in range(taps):
+            index = jnp.clip(i0 + di, 0, r - 1) * r + jnp.clip(j0 + dj, 0, r - 1)
+            image = scatter_add(image, index, windows[di, dj])
+    return image.reshape(r, r)

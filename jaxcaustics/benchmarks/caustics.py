@@ -17,6 +17,12 @@ half their difference estimates its own noise, reported per `R` beside the error
 subtracted in quadrature in `caustic_error_denoised`). Reference maps are cached under
 `<out>/caustics_reference/`.
 
+The error order with `N` at fixed `R` (`log(e(N₁)/e(N₂)) / log(N₂/N₁)` between successive
+`N`, default samples) is printed per method and `R`, for the smooth (fold-free analytic)
+surfaces `SMOOTH` and for the whole suite, from the denoised errors; `caustics.json` holds it
+under `orders`. A reduced run (fewer sizes, fewer photons) is `args.sizes_n`, `args.sizes_r`,
+`args.photons` (attributes of `args`, for calls from Python).
+
 The plot `<out>/caustics.png` (matplotlib) shows time against caustic error, log-log, one dot
 per configuration (colour by method and samples, with a legend), the Pareto front joined by a
 line, labels `N/R`; `<out>/caustics.json` holds every number.
@@ -37,6 +43,7 @@ QUICK_N, QUICK_R = (32, 64), (64, 128)
 PHOTONS, QUICK_PHOTONS = 256, 16  # per pixel at the largest R, per seed
 SEEDS = (0, 1)
 TIME_BUDGET_S, QUICK_TIME_BUDGET_S = 0.6, 0.15  # per configuration and measurement
+SMOOTH = ("bump_weak", "bump", "sines")  # fold-free analytic surfaces
 
 
 def _timeit(fn, arg, budget, min_reps=3, max_reps=40):
@@ -105,6 +112,28 @@ def _pareto(points):
     return sorted(front, key=lambda i: points[i][0])
 
 
+def _orders(rows, ns, rs):
+    """Error orders with N at fixed R between successive N (default samples), from the
+    denoised per-surface errors: over `SMOOTH` and over the whole suite."""
+
+    def denoised(row, names):
+        per = row["per_surface"]
+        return float(np.mean([np.sqrt(max(per[k]["caustic_error"] ** 2 - per[k]["reference_noise"] ** 2, 0.0))
+                              for k in names if k in per]))
+
+    out = []
+    for method in sorted({r["method"] for r in rows}):
+        for r in rs:
+            by_n = {row["n"]: row for row in rows if row["method"] == method and row["r"] == r and row["default"]}
+            for n1, n2 in zip(ns, ns[1:]):
+                if n1 not in by_n or n2 not in by_n:
+                    continue
+                a, b = by_n[n1], by_n[n2]
+                order = lambda names: float(np.log(denoised(a, names) / max(denoised(b, names), 1e-12)) / np.log(n2 / n1))  # noqa: E731
+                out.append(dict(method=method, r=r, n=[n1, n2], smooth=order(SMOOTH), suite=order(list(a["per_surface"]))))
+    return out
+
+
 def pareto_figure(rows):
     """A matplotlib `Figure`: time per call against caustic error, log-log, one marker per
     configuration (colour by method option), the Pareto front joined, points labelled `N/R`."""
@@ -156,6 +185,9 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ns, rs = (QUICK_N, QUICK_R) if quick else (SIZES_N, SIZES_R)
     photons = QUICK_PHOTONS if quick else PHOTONS
+    ns = tuple(getattr(args, "sizes_n", None) or ns)
+    rs = tuple(getattr(args, "sizes_r", None) or rs)
+    photons = int(getattr(args, "photons", None) or photons)
     budget = QUICK_TIME_BUDGET_S if quick else TIME_BUDGET_S
     r_ref = max(rs)
     started = time.perf_counter()
@@ -232,6 +264,11 @@ def main(args) -> int:
         better = [rows[j]["caustic_error"] for j in front if rows[j]["time_s"] <= row["time_s"]]
         row["front_time_ratio"] = min(faster) / row["time_s"] if faster else 1.0
         row["front_error_ratio"] = min(better) / row["caustic_error"] if better else 1.0
+    orders = _orders(rows, ns, rs)
+    print("\nError order with N at fixed R (denoised caustic error, default samples):")
+    for o in orders:
+        print(f"  {o['method']:>9} R={o['r']:5d} N {o['n'][0]:4d}→{o['n'][1]:4d}: smooth {o['smooth']:5.2f}"
+              f"  suite {o['suite']:5.2f}")
     print("\nPareto front (time, caustic error):")
     for i in front:
         r = rows[i]
@@ -248,7 +285,7 @@ def main(args) -> int:
         reference=dict(resolution=r_ref, photons_per_pixel=photons, seeds=list(SEEDS),
                        noise_caustic_error_by_r={str(k): v for k, v in ref_noise.items()},
                        surfaces=sorted(suite)),
-        device=str(jax.devices()[0]), dtype="float32", rows=rows,
+        device=str(jax.devices()[0]), dtype="float32", rows=rows, orders=orders,
         pareto=[dict(option=rows[i]["option"], n=rows[i]["n"], r=rows[i]["r"], samples=rows[i]["samples"])
                 for i in front],
         wall_s=time.perf_counter() - started,
