@@ -71,16 +71,18 @@ def _suite(n_fine):
             for name, s in analytic.default_suite(n_fine).items() if name != "flat"}
 
 
-def _reference(surfaces_, r, photons, cache: Path, quiet=False):
-    """name → (mean map (r, r), noise map estimate) at resolution r, cached."""
-    from jaxcaustics import reference
+def _reference(surfaces_, r, photons, cache: Path, quiet=False, n_fine=None):
+    """name → (mean map (r, r), noise map estimate) at resolution r, cached (the simulated
+    surfaces' files also keyed by `n_fine`, the size they were simulated at)."""
+    from jaxcaustics import analytic, reference
 
     cache.mkdir(parents=True, exist_ok=True)
     out = {}
     for name, s in surfaces_.items():
         maps = []
         for seed in SEEDS:
-            path = cache / f"{name}_R{r}_P{photons}_s{seed}.npy"
+            simulated = n_fine is not None and isinstance(s, analytic.Interpolated)
+            path = cache / f"{name}{f'_N{n_fine}' if simulated else ''}_R{r}_P{photons}_s{seed}.npy"
             if path.exists():
                 maps.append(np.load(path))
                 continue
@@ -194,7 +196,7 @@ def main(args) -> int:
 
     suite = _suite(max(ns))
     print(f"reference: {len(suite)} surfaces at R={r_ref}, {len(SEEDS)} seeds × {photons} photons/pixel", flush=True)
-    ref = _reference(suite, r_ref, photons, out / "caustics_reference")
+    ref = _reference(suite, r_ref, photons, out / "caustics_reference", n_fine=max(ns))
     ref_noise = {}
     for r in rs:
         f = r_ref // r
