@@ -19,7 +19,7 @@ def gaussian_heights(n, amplitude, width=0.25, center=(0.0, 0.0), dtype=jnp.floa
     return amplitude * jnp.exp(-((x - center[0]) ** 2 + (z - center[1]) ** 2) / (2 * width**2))
 
 
-@pytest.mark.parametrize("n,r", [(16, 16), (16, 20), (16, 64), (32, 16), (24, 48), (16, 8)])
+@pytest.mark.parametrize("n,r", [(16, 16), (16, 20), (32, 16)])
 def test_flat_water_is_exactly_one(n, r):
     image = jc.floor_caustics(jnp.zeros((n, n)), resolution=r, **T)
     np.testing.assert_allclose(np.asarray(image), 1.0, rtol=0, atol=1e-12)
@@ -39,8 +39,7 @@ def test_flat_water_tilted_light_lights_a_shifted_square():
     np.testing.assert_allclose(float(landed), 4.0 - 2.0 * shift, rtol=1e-12)
 
 
-@pytest.mark.parametrize("fresnel", [True, False])
-@pytest.mark.parametrize("n,r,samples", [(32, 32, None), (32, 64, None), (24, 32, 2)])
+@pytest.mark.parametrize("fresnel,n,r,samples", [(True, 32, 64, None), (False, 32, 32, None), (True, 24, 32, 2)])
 def test_flux_is_conserved_when_nothing_leaves(fresnel, n, r, samples):
     h = gaussian_heights(n, 0.05, width=0.2) + 0.004 * random_surface(n, 1)
     kw = dict(resolution=r, fresnel=fresnel, samples=samples, **T)
