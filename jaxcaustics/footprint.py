@@ -24,9 +24,10 @@ gather of the cotangent map per window pixel and elementwise products. For windo
 `UNROLL_TAPS` a side only `(M, M)` per-axis data (window start, rectangle ends, width) is
 materialised in a `lax.cond`, together with the flux, and each window pixel's weight and
 slopes are recomputed from it by exact arithmetic (bitwise the same in every copy XLA makes),
-in unrolled code: no loop, so no stacked loop residuals, and the `taps × taps` window of
-each cell goes to the map in one scatter of whole windows (`_kernels.scatter_add_windows`,
-about twice as fast as `taps²` flat scatter-adds once the map outgrows the cache). Wider windows use `lax.scan`s
+in unrolled code: no loop, so no stacked loop residuals. The map itself gets each cell's
+`taps × taps` window in one scatter of whole windows (`_kernels.scatter_add_windows`,
+1.3–2× faster than `taps²` flat scatter-adds at 512² → 1536², where the map outgrows the
+cache); the tangent keeps the flat scatter-adds, whose transpose is cheaper. Wider windows use `lax.scan`s
 (compiles once for any window) over weights and slopes materialised in the conditional.
 """
 
@@ -196,6 +197,10 @@ def _pixel(axis, k: int, resolution: int, slopes: bool = False):
     return w, (s_hi - s_lo) / width, (0.5 * (s_hi + s_lo) - w) * g / width
 
 
+def _index(az, ax, di: int, dj: int, r: int):
+    return jnp.clip(az[0] + di, 0, r - 1) * r + jnp.clip(ax[0] + dj, 0, r - 1)
+
+
 def _unrolled(az, ax, flux, resolution: int, taps: int):
     r = resolution
     rows = jnp.stack([_pixel(az, k, r) for k in range(taps)])
@@ -244,12 +249,16 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
         rows.append((w, sc * dcz + sw * drz))
         w, sc, sw = _pixel(ax, k, r, slopes=True)
         cols.append((w, sc * dcx + sw * drx))
-    wz, dwz = (jnp.stack(a) for a in zip(*rows))
-    wx, dwx = (jnp.stack(a) for a in zip(*cols))
-    fz = flux * wz
-    dfz = dflux * wz + flux * dwz  # d(flux · az[di])
-    windows = dfz[:, None] * wx[None, :] + fz[:, None] * dwx[None, :]
-    return image, scatter_add_windows(r, az[0], ax[0], windows)
+    # The tangent keeps one flat scatter-add per window pixel: its transpose (reverse mode)
+    # is then flat gathers and elementwise products; a window scatter's transpose, a window
+    # gather reduced over the window, measured 2× slower (256² and 512² → 1536²).
+    dimage = jnp.zeros((r * r,), flux.dtype)
+    for di, (wz, dwz) in enumerate(rows):
+        fz = flux * wz
+        dfz = dflux * wz + flux * dwz  # d(flux · az[di])
+        for dj, (wx, dwx) in enumerate(cols):
+            dimage = scatter_add(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
+    return image, dimage.reshape(r, r)
 
 
 def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
