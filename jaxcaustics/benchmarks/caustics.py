@@ -17,6 +17,12 @@ half their difference estimates its own noise, reported per `R` beside the error
 subtracted in quadrature in `caustic_error_denoised`). Reference maps are cached under
 `<out>/caustics_reference/`.
 
+The error order with `N` at fixed `R` (`log(e(N₁)/e(N₂)) / log(N₂/N₁)` between successive
+`N`, default samples) is printed per method and `R`, for the smooth (fold-free analytic)
+surfaces `SMOOTH` and for the whole suite, from the denoised errors; `caustics.json` holds it
+under `orders`. A reduced run (fewer sizes, fewer photons) is `args.sizes_n`, `args.sizes_r`,
+`args.photons` (attributes of `args`, for calls from Python).
+
 The plot `<out>/caustics.png` (matplotlib) shows time against caustic error, log-log, one dot
 per configuration (colour by method and samples, with a legend), the Pareto front joined by a
 line, labels `N/R`; `<out>/caustics.json` holds every number.
@@ -37,6 +43,7 @@ QUICK_N, QUICK_R = (32, 64), (64, 128)
 PHOTONS, QUICK_PHOTONS = 256, 16  # per pixel at the largest R, per seed
 SEEDS = (0, 1)
 TIME_BUDGET_S, QUICK_TIME_BUDGET_S = 0.6, 0.15  # per configuration and measurement
+SMOOTH = ("bump_weak", "bump", "sines")  # fold-free analytic surfaces
 
 
 def _timeit(fn, arg, budget, min_reps=3, max_reps=40):
@@ -64,16 +71,18 @@ def _suite(n_fine):
             for name, s in analytic.default_suite(n_fine).items() if name != "flat"}
 
 
-def _reference(surfaces_, r, photons, cache: Path, quiet=False):
-    """name → (mean map (r, r), noise map estimate) at resolution r, cached."""
-    from jaxcaustics import reference
+def _reference(surfaces_, r, photons, cache: Path, quiet=False, n_fine=None):
+    """name → (mean map (r, r), noise map estimate) at resolution r, cached (the simulated
+    surfaces' files also keyed by `n_fine`, the size they were simulated at)."""
+    from jaxcaustics import analytic, reference
 
     cache.mkdir(parents=True, exist_ok=True)
     out = {}
     for name, s in surfaces_.items():
         maps = []
         for seed in SEEDS:
-            path = cache / f"{name}_R{r}_P{photons}_s{seed}.npy"
+            simulated = n_fine is not None and isinstance(s, analytic.Interpolated)
+            path = cache / f"{name}{f'_N{n_fine}' if simulated else ''}_R{r}_P{photons}_s{seed}.npy"
             if path.exists():
                 maps.append(np.load(path))
                 continue
@@ -103,6 +112,28 @@ def _pareto(points):
         if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for j, (t2, e2) in enumerate(points) if j != i):
             front.append(i)
     return sorted(front, key=lambda i: points[i][0])
+
+
+def _orders(rows, ns, rs):
+    """Error orders with N at fixed R between successive N (default samples), from the
+    denoised per-surface errors: over `SMOOTH` and over the whole suite."""
+
+    def denoised(row, names):
+        per = row["per_surface"]
+        return float(np.mean([np.sqrt(max(per[k]["caustic_error"] ** 2 - per[k]["reference_noise"] ** 2, 0.0))
+                              for k in names if k in per]))
+
+    out = []
+    for method in sorted({r["method"] for r in rows}):
+        for r in rs:
+            by_n = {row["n"]: row for row in rows if row["method"] == method and row["r"] == r and row["default"]}
+            for n1, n2 in zip(ns, ns[1:]):
+                if n1 not in by_n or n2 not in by_n:
+                    continue
+                a, b = by_n[n1], by_n[n2]
+                order = lambda names: float(np.log(denoised(a, names) / max(denoised(b, names), 1e-12)) / np.log(n2 / n1))  # noqa: E731
+                out.append(dict(method=method, r=r, n=[n1, n2], smooth=order(SMOOTH), suite=order(list(a["per_surface"]))))
+    return out
 
 
 def pareto_figure(rows):
@@ -156,13 +187,16 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     ns, rs = (QUICK_N, QUICK_R) if quick else (SIZES_N, SIZES_R)
     photons = QUICK_PHOTONS if quick else PHOTONS
+    ns = tuple(getattr(args, "sizes_n", None) or ns)
+    rs = tuple(getattr(args, "sizes_r", None) or rs)
+    photons = int(getattr(args, "photons", None) or photons)
     budget = QUICK_TIME_BUDGET_S if quick else TIME_BUDGET_S
     r_ref = max(rs)
     started = time.perf_counter()
 
     suite = _suite(max(ns))
     print(f"reference: {len(suite)} surfaces at R={r_ref}, {len(SEEDS)} seeds × {photons} photons/pixel", flush=True)
-    ref = _reference(suite, r_ref, photons, out / "caustics_reference")
+    ref = _reference(suite, r_ref, photons, out / "caustics_reference", n_fine=max(ns))
     ref_noise = {}
     for r in rs:
         f = r_ref // r
@@ -232,6 +266,11 @@ def main(args) -> int:
         better = [rows[j]["caustic_error"] for j in front if rows[j]["time_s"] <= row["time_s"]]
         row["front_time_ratio"] = min(faster) / row["time_s"] if faster else 1.0
         row["front_error_ratio"] = min(better) / row["caustic_error"] if better else 1.0
+    orders = _orders(rows, ns, rs)
+    print("\nError order with N at fixed R (denoised caustic error, default samples):")
+    for o in orders:
+        print(f"  {o['method']:>9} R={o['r']:5d} N {o['n'][0]:4d}→{o['n'][1]:4d}: smooth {o['smooth']:5.2f}"
+              f"  suite {o['suite']:5.2f}")
     print("\nPareto front (time, caustic error):")
     for i in front:
         r = rows[i]
@@ -248,7 +287,7 @@ def main(args) -> int:
         reference=dict(resolution=r_ref, photons_per_pixel=photons, seeds=list(SEEDS),
                        noise_caustic_error_by_r={str(k): v for k, v in ref_noise.items()},
                        surfaces=sorted(suite)),
-        device=str(jax.devices()[0]), dtype="float32", rows=rows,
+        device=str(jax.devices()[0]), dtype="float32", rows=rows, orders=orders,
         pareto=[dict(option=rows[i]["option"], n=rows[i]["n"], r=rows[i]["r"], samples=rows[i]["samples"])
                 for i in front],
         wall_s=time.perf_counter() - started,
