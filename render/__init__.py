@@ -1,7 +1,8 @@
 """render: the rasteriser and compositor built on jaxcaustics.
 
 Cameras (`look_at`, `orthographic`, `mirror`, `project`, `pixel_ray`, `unproject_to_plane`),
-the rasteriser (`rasterize` → `Fragments` → `interpolate`), meshes (`grid_mesh`, ...), shading
+the rasteriser (`rasterize` → `Fragments` → `interpolate`), rays against the water's
+heightfield (`render.heightfield`), meshes (`grid_mesh`, ...), shading
 (`render.shade`), and the frame pipeline (`render_frame`, `Renderer`, `default_camera`, the
 pass planner `Plan`) with its output encoding (`render.output`). The browser viewer is
 `render.viewer`.
@@ -43,3 +44,4 @@ from .frame import (
     render_frame as render_frame,
 )
 from .planner import Plan as Plan
+from . import heightfield as heightfield

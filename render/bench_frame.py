@@ -4,13 +4,16 @@ The default scene (the paper's Fig. 1: tiled pool, floating ball, slanting sun) 
 256² water and 256² light maps, float32, one water step per frame. Every time is the median of
 repeats after warm-up (`block_until_ready`), compile times reported apart. Rows:
 
-- the frame's passes one by one (each jitted on its own: water step, caustic maps, scene
-  G-buffer, scene shading, mirrored reflection, water surface + refraction + composition),
+- the frame's passes one by one: water step, caustic maps, the static pass (per camera: the
+  scene's and the mirrored G-buffers with their fixed shading terms; cached across frames),
+  the scene's lighting by the light maps, the water's heightfield ray-cast, and all per-frame
+  passes after the light maps together,
 - whole frames (`Renderer`, one jit per plan) with the planner on and off, on moving and on
   flat water, with and without chromatic aberration, refraction by constant distance and by
   depth march, and from below the surface.
 
-Frames per second count the water step, the caustic maps and every pass.
+Frames per second count the water step, the caustic maps and every per-frame pass (the static
+pass runs once per camera: a moving camera adds its row).
 """
 
 from __future__ import annotations
@@ -53,8 +56,7 @@ def main(args) -> int:
     from jaxcaustics.image import write_image
     from jaxcaustics.scene import default_scene
 
-    from . import frame
-    from .camera import mirror
+    from . import frame, heightfield
     from .output import display_image
 
     quick = bool(args.quick)
@@ -74,33 +76,30 @@ def main(args) -> int:
 
     def row(name, compile_s, ms, **extra):
         rows.append(dict(name=name, compile_s=compile_s, ms=ms, **extra))
-        print(f"  {name:<44} {ms:8.1f} ms   (compile {compile_s:5.1f} s)", flush=True)
+        print(f"  {name:<58} {ms:8.1f} ms   (compile {compile_s:5.1f} s)", flush=True)
 
     # -- the passes one by one ---------------------------------------------------------------
     r = frame.Renderer(scene, frame.default_camera("above", size, size), caustic_resolution=n)
     r(h)
-    budgets = r._budgets
     plan = r.plan(h)
     cam = r.camera
     iors = tuple(jnp.asarray(i, h.dtype) for i in r.iors)
+    sun = jnp.stack(r._frame.l)
     step = jax.jit(lambda s: jc.step(s, params))
     row("water step", *_timed(lambda: step(state), repeats))
     row("caustic maps (3 channels)", *_timed(lambda: r.light_maps(h, plan), repeats))
     maps = r.light_maps(h, plan)
-    gbuffer = jax.jit(lambda c, m: frame.gbuffer(c, m, scene, budgets[0])[0])
-    row("scene G-buffer (rasterise + attributes)", *_timed(lambda: gbuffer(cam, r.mesh), repeats))
-    g = gbuffer(cam, r.mesh)
-    shade_scene = jax.jit(lambda g, maps: frame.shade_scene(g, cam, scene, r._frame, maps, r._t_flat))
-    row("scene shading (Phong, caustics, shadows)", *_timed(lambda: shade_scene(g, maps), repeats))
-    rgb = shade_scene(g, maps)
-    mirrored = mirror(cam)
-    reflect = jax.jit(lambda c, m, maps: frame.shade_scene(frame.gbuffer(c, m, scene, budgets[1])[0], c, scene,
-                                                           r._frame, maps, r._t_flat))
-    row("reflection (mirrored camera)", *_timed(lambda: reflect(mirrored, r.above, maps), repeats))
-    faces = r._water_faces(n)
-    water = jax.jit(lambda h, f, rgb, g: frame._water(cam, h, f, iors, rgb, g, None, plan, jnp.stack(r._frame.l),
-                                                      budgets[2])[0])
-    row("water surface, refraction ×3, Fresnel", *_timed(lambda: water(h, faces, rgb, g), repeats))
+    maps_shape = (int(scene.n_receivers), r.resolution)
+    static = lambda: frame.static_pass(cam, scene, r.mesh, r.above, r._frame, maps_shape, view="above",
+                                       reflection=plan.reflection, budgets=r._budgets, water=n)
+    row("static: G-buffers, lighting terms, reflection (per camera)", *_timed(static, repeats))
+    st = static()
+    light = jax.jit(frame.light_scene)
+    row("scene lighting (light maps × fixed terms)", *_timed(lambda: light(st.light, maps, r._t_flat), repeats))
+    cast = jax.jit(heightfield.intersect)
+    row("water ray-cast (heightfield hits)", *_timed(lambda: cast(h, st.origin, st.direction), repeats))
+    per_frame = lambda: frame.frame_pass(h, maps, st, cam, iors, r._t_flat, sun, plan=plan)
+    row("per frame: lighting, water, refraction ×3, composite", *_timed(per_frame, repeats))
 
     # -- whole frames ------------------------------------------------------------------------
     flat = jnp.zeros_like(h)

@@ -155,9 +155,16 @@ def orthographic(eye, target, up=(0.0, 1.0, 0.0), *, half_height=1.0, width: int
                   jnp.asarray(far, dtype), ORTHOGRAPHIC, width, height)
 
 
+def _rotate(rotation, v):
+    """`v @ rotation.T` for `(..., 3)` vectors, written out (an XLA CPU matmul with a
+    3-long contraction is ~6× slower than the elementwise form)."""
+    return jnp.stack([v[..., 0] * rotation[j, 0] + v[..., 1] * rotation[j, 1] + v[..., 2] * rotation[j, 2]
+                      for j in range(3)], axis=-1)
+
+
 def to_camera_space(camera: Camera, points) -> jnp.ndarray:
     """World points `(..., 3)` → camera-space points `(..., 3)` (camera looks along −z)."""
-    return (jnp.asarray(points) - camera.eye) @ camera.rotation.T
+    return _rotate(camera.rotation, jnp.asarray(points) - camera.eye)
 
 
 def project(camera: Camera, points) -> jnp.ndarray:
@@ -210,11 +217,11 @@ def pixel_ray(camera: Camera, px, py) -> tuple[jnp.ndarray, jnp.ndarray]:
     x = (2 * px / camera.width - 1) * camera.aspect * camera.scale
     y = (1 - 2 * py / camera.height) * camera.scale
     if camera.kind == PERSPECTIVE:
-        d = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1) @ camera.rotation
-        direction = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+        d = _rotate(camera.rotation.T, jnp.stack([x, y, -jnp.ones_like(x)], axis=-1))
+        direction = d / jnp.sqrt(d[..., 0:1] ** 2 + d[..., 1:2] ** 2 + d[..., 2:3] ** 2)
         origin = jnp.broadcast_to(camera.eye, direction.shape)
     else:
-        origin = camera.eye + jnp.stack([x, y, jnp.zeros_like(x)], axis=-1) @ camera.rotation
+        origin = camera.eye + _rotate(camera.rotation.T, jnp.stack([x, y, jnp.zeros_like(x)], axis=-1))
         direction = jnp.broadcast_to(camera.forward, origin.shape)
     return origin, direction
 

@@ -36,7 +36,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcaustics as jc
-from jaxcaustics._kernels import materialized
 from jaxcaustics.optics import DEFAULT_IOR, check_ior, flat_transmittance
 from jaxcaustics.scene import Scene, caustic_map, default_scene, light_frame
 from jaxcaustics.scene.light import to_pixels
@@ -44,7 +43,8 @@ from jaxcaustics.scene.light import to_pixels
 from . import shade
 from .camera import Camera, clip_to_pixels, linear_depth, look_at, mirror, pixel_ray, project
 from .geometry import RIM, SceneMesh, scene_mesh, surface_attributes
-from .mesh import grid_faces, grid_mesh, grid_vertices
+from . import heightfield
+from ._once import once
 from .planner import REFRACTIONS, VIEWS, Plan, plan_frame
 from .raster import interpolate, rasterize
 
@@ -111,28 +111,39 @@ def _to_eye(camera: Camera, point):
     return jnp.broadcast_to(-camera.forward, point.shape)
 
 
-def _sample_maps(maps, receiver, u, v):
-    """Bilinear samples of the per-receiver light maps `(K, R, R[, C])` at light-space `(u, v)`:
-    `(…, C)`."""
-    if maps.ndim == 3:
-        maps = maps[..., None]
-    k, r = maps.shape[0], maps.shape[1]
+class SceneLight(eqx.Module):
+    """A G-buffer's shading, split into what the scene, light and camera fix and what the
+    light maps change per frame: `rgb = base + gain · light`, where `light` `(H, W, C)` is 1
+    above the water and `t_flat · maps(u, v)` under it (the light maps' bilinear sample at the
+    point's light-space position: texel `index` `(H, W, 4)` int32 into the flattened maps
+    `(K·R·R, C)`, `weight` `(H, W, 4)`, zero outside the maps; `t_flat` alone without maps).
+    Phong is linear in the light's irradiance, so this is exactly `shade_scene`."""
+
+    base: jnp.ndarray
+    gain: jnp.ndarray
+    under: jnp.ndarray
+    index: jnp.ndarray
+    weight: jnp.ndarray
+
+
+def _map_taps(receiver, u, v, k: int, r: int):
+    """Bilinear taps of the per-receiver light maps `(K, R, R[, C])` at light-space `(u, v)`."""
     px, py = to_pixels(u, v, r)
     inside = (px > -0.5) & (px < r - 0.5) & (py > -0.5) & (py < r - 0.5)
     x0 = jnp.clip(jnp.floor(px), 0, r - 2).astype(jnp.int32)
     y0 = jnp.clip(jnp.floor(py), 0, r - 2).astype(jnp.int32)
-    fx = jnp.clip(px - x0, 0.0, 1.0)[..., None]
-    fy = jnp.clip(py - y0, 0.0, 1.0)[..., None]
-    kk = jnp.clip(receiver, 0, k - 1)
-    top = maps[kk, y0, x0] * (1 - fx) + maps[kk, y0, x0 + 1] * fx
-    bottom = maps[kk, y0 + 1, x0] * (1 - fx) + maps[kk, y0 + 1, x0 + 1] * fx
-    return jnp.where(inside[..., None], top * (1 - fy) + bottom * fy, 0.0)
+    fx = jnp.clip(px - x0, 0.0, 1.0)
+    fy = jnp.clip(py - y0, 0.0, 1.0)
+    base = (jnp.clip(receiver, 0, k - 1) * r + y0) * r + x0
+    index = jnp.stack([base, base + 1, base + r, base + r + 1], -1)
+    weight = jnp.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return index, weight * inside[..., None]
 
 
-def shade_scene(g: GBuffer, camera: Camera, scene: Scene, frame, maps, t_flat):
-    """Phong-lit scene colours `(H, W, 3)` (no water in front): under water lit by the sun
-    refracted through flat water (`frame.t0`) times the caustic/shadow maps and attenuated along
-    the light's path in water; above water lit by the sun directly."""
+def scene_light(g: GBuffer, camera: Camera, scene: Scene, frame, maps_shape) -> SceneLight:
+    """The `SceneLight` terms of the G-buffer `g`; `maps_shape` `(K, R, …)` of the light maps
+    it will be lit with (static; `None`: uniform light only). Under water the sun arrives refracted
+    through flat water (`frame.t0`), attenuated along its path in water; above it directly."""
     p = g.point
     to_eye = _to_eye(camera, p)
     n = g.normal * jnp.where(shade.dot(g.normal, to_eye) < 0, -1.0, 1.0)
@@ -141,37 +152,127 @@ def shade_scene(g: GBuffer, camera: Camera, scene: Scene, frame, maps, t_flat):
     l = jnp.stack(frame.l)
     to_light = jnp.where(under, -t0, -l)
     u_b, v_b, d_b = frame.below((p[..., 0], p[..., 1], p[..., 2]))
-    # Above the water the sun shines directly (shadows between objects above the water are not
-    # modelled); under it, through the water: the maps hold caustics and shadows.
-    below = t_flat if maps is None else t_flat * _sample_maps(maps, g.receiver, u_b, v_b)
-    factor = jnp.where(under, below, 1.0)
-
-    absorbed = jnp.exp(-jnp.asarray(shade.WATER_ABSORPTION) * jnp.maximum(d_b, 0.0)[..., None])
-    light = SUN * factor * jnp.where(under, absorbed, 1.0)
-    rgb = shade.phong(g.albedo, n, to_light, to_eye, light=light, specular=g.specular,
-                      shininess=g.shininess, ambient=AMBIENT * SUN * jnp.where(under, absorbed, 1.0))
-    return jnp.where(g.covered[..., None], rgb, 0.0)
-
-
-def _project_pixels(camera: Camera, points):
-    return clip_to_pixels(camera, project(camera, points))
+    absorbed = jnp.where(under, jnp.exp(-jnp.asarray(shade.WATER_ABSORPTION) * jnp.maximum(d_b, 0.0)[..., None]), 1.0)
+    # Phong with a unit sun gives the lit part; the ambient part does not see the maps.
+    lit = shade.phong(g.albedo, n, to_light, to_eye, light=1.0, specular=g.specular, shininess=g.shininess)
+    covered = g.covered[..., None]
+    base = jnp.where(covered, g.albedo * (AMBIENT * SUN * absorbed), 0.0)
+    gain = jnp.where(covered, lit * (SUN * absorbed), 0.0)
+    if maps_shape is None:
+        index = jnp.zeros(p.shape[:-1] + (4,), jnp.int32)
+        weight = jnp.zeros(p.shape[:-1] + (4,), p.dtype)
+    else:
+        index, weight = _map_taps(g.receiver, u_b, v_b, maps_shape[0], maps_shape[1])
+    return SceneLight(base, gain, under, index, weight)
 
 
-def _refract_sample(camera, image, g_depth, surface, direction, distance, refraction: str):
+def light_scene(terms: SceneLight, maps, t_flat):
+    """Scene colours `(H, W, 3)` from the `SceneLight` terms and the light maps `(K, R, R[, C])`
+    (or `None`: uniform light through flat water)."""
+    if maps is None:
+        light = t_flat
+    else:
+        flat = maps.reshape(-1, 1 if maps.ndim == 3 else maps.shape[-1])
+        light = t_flat * sum(terms.weight[..., c, None] * flat[terms.index[..., c]] for c in range(4))
+    return terms.base + terms.gain * jnp.where(terms.under, light, 1.0)
+
+
+def shade_scene(g: GBuffer, camera: Camera, scene: Scene, frame, maps, t_flat):
+    """Phong-lit scene colours `(H, W, 3)` (no water in front): under water lit by the sun
+    refracted through flat water (`frame.t0`) times the caustic/shadow maps and attenuated along
+    the light's path in water; above water lit by the sun directly. (`scene_light` then
+    `light_scene`: the frame computes the first once per camera.)"""
+    terms = scene_light(g, camera, scene, frame, None if maps is None else maps.shape)
+    return light_scene(terms, maps, t_flat)
+
+
+class StaticPass(eqx.Module):
+    """What a frame needs that only the scene, the light and the camera determine (computed
+    once per camera by `static_pass`; `(H, W, …)` per pixel).
+
+    - `origin`, `direction`: the pixel rays (unit directions); `span`: where they cross the
+      prism over the water's square (`heightfield.square_span`, for an `(n, n)` grid).
+    - `point`, `t_scene`: the scene point each pixel sees and its ray distance (`inf`: none).
+    - `depth`: the scene's linear depth along the view axis (`camera.far` where none).
+    - `light`: the scene's `SceneLight` (from below with the water's tint folded in).
+    - `background`: the sky (from above) or the deep water's colour (from below).
+    - `reflection`: from above the premultiplied reflection texture `(H·W, 4)` (rgb · seen,
+      seen); from below the mirrored underwater scene's `SceneLight` and where it is seen
+      `(H, W, 1)` (lit per frame); `None` without a reflection pass.
+    - `overflow`: `()` rasteriser work beyond the budgets (0: complete).
+    """
+
+    origin: jnp.ndarray
+    direction: jnp.ndarray
+    span: tuple
+    point: jnp.ndarray
+    t_scene: jnp.ndarray
+    depth: jnp.ndarray
+    light: SceneLight
+    background: jnp.ndarray
+    reflection: object
+    overflow: jnp.ndarray
+
+
+def _tinted(terms: SceneLight, distance) -> SceneLight:
+    """`terms` seen through `distance` `(H, W, 1)` of water (`shade.water_tint` is affine)."""
+    keep = jnp.exp(-jnp.asarray(shade.WATER_ABSORPTION) * distance)
+    base = terms.base * keep + jnp.asarray(shade.WATER_COLOR) * (1.0 - keep)
+    return SceneLight(base, terms.gain * keep, terms.under, terms.index, terms.weight)
+
+
+def _static_pass(camera, scene, mesh, above, frame, maps_shape, view: str, reflection: bool, budgets, water: int):
+    g, overflow = gbuffer(camera, mesh, scene, budgets[0])
+    jj, ii = jnp.meshgrid(jnp.arange(camera.width) + 0.5, jnp.arange(camera.height) + 0.5)
+    origin, direction = pixel_ray(camera, jj, ii)
+    t_scene = jnp.where(g.covered, shade.dot(g.point - origin, direction)[..., 0], jnp.inf)
+    lin = linear_depth(camera, jnp.where(jnp.isfinite(g.depth), g.depth, 1.0))
+    lin = jnp.where(jnp.isfinite(g.depth), lin, camera.far)
+    terms = scene_light(g, camera, scene, frame, maps_shape)
+    sun_dir = jnp.stack(frame.l)
+    if view == "above":
+        background = shade.sky(direction, sun_dir)
+    else:  # the camera is under water: the scene is seen through it
+        terms = _tinted(terms, shade.norm(g.point - camera.eye))
+        background = jnp.broadcast_to(jnp.asarray(shade.WATER_COLOR, origin.dtype) * SUN * AMBIENT, origin.shape)
+    mirrored_light = None
+    if reflection:
+        mirrored = mirror(camera)
+        gm, over = gbuffer(mirrored, above if view == "above" else mesh, scene, budgets[1])
+        overflow = overflow + over
+        seen = gm.covered & ((gm.point[..., 1] > 0) if view == "above" else (gm.point[..., 1] < 0))
+        terms_m = scene_light(gm, mirrored, scene, frame, maps_shape)
+        if view == "above":  # lit by the sun directly: no light maps, the whole texture is fixed
+            rgb = light_scene(terms_m, None, 1.0)
+            mirrored_light = jnp.concatenate([rgb, jnp.ones_like(rgb[..., :1])], -1) * seen[..., None]
+            mirrored_light = mirrored_light.reshape(-1, 4)
+        else:  # the underwater scene, lit by the light maps per frame
+            mirrored_light = (terms_m, seen[..., None].astype(origin.dtype))
+    span = heightfield.square_span(water, origin, direction)
+    return StaticPass(origin, direction, span, g.point, t_scene, lin, terms, background, mirrored_light, overflow)
+
+
+static_pass = jax.jit(_static_pass, static_argnames=("maps_shape", "view", "reflection", "budgets", "water"))
+"""`static_pass(camera, scene, mesh, above, frame, maps_shape, view, reflection, budgets, water)` →
+`StaticPass`: the scene's G-buffer (and the mirrored one) and their fixed shading terms, for
+an `(water, water)` water grid."""
+
+
+def _refract_sample(camera, depth_texels, surface, direction, distance, refraction: str):
     """Where refracted rays from the water `surface` meet the scene, as pixel coordinates, and
     the distance travelled in water. `"constant"`: at `distance` along the ray (the paper's
     constant-distance assumption, here the distance to the scene behind the pixel);
-    `"march"`: the first crossing of the scene's depth buffer by a screen-space march over
-    `[0, 2·distance]`, refined by two secant steps."""
+    `"march"`: the first crossing of the scene's linear depth (`depth_texels` `(H·W, 1)`) by a
+    screen-space march over `[0, 2·distance]`, refined by two secant steps."""
     if refraction == "constant":
         q = _project_pixels(camera, surface + direction * distance[..., None])
         return q[..., 0], q[..., 1], distance
-    lin = linear_depth(camera, jnp.where(jnp.isfinite(g_depth), g_depth, 1.0))
-    lin = jnp.where(jnp.isfinite(g_depth), lin, camera.far)[..., None]
+    w, h = camera.width, camera.height
 
     def gap(s):  # > 0 while the ray is in front of the scene
         q = _project_pixels(camera, surface + direction * s[..., None])
-        scene = shade.sample_bilinear(lin, q[..., 0], q[..., 1])[..., 0]
+        taps = once(lambda a, b: shade.bilinear_taps(w, h, a, b)[:3], q[..., 0], q[..., 1])
+        scene = shade.sample_taps(depth_texels, (*taps, int(w > 1), w * int(h > 1)))[..., 0]
         return scene - linear_depth(camera, q[..., 2]), q
 
     top = 2.0 * distance
@@ -184,36 +285,56 @@ def _refract_sample(camera, image, g_depth, surface, direction, distance, refrac
 
     zero = jnp.zeros_like(distance)
     lo, hi, found = jax.lax.fori_loop(0, MARCH_STEPS, body, (zero, zero + top, zero > 1))
-    for _ in range(2):
+
+    def secant(_, c):
+        lo, hi = c
         glo, ghi = gap(lo)[0], gap(hi)[0]
         mid = lo + (hi - lo) * glo / jnp.where(glo - ghi != 0, glo - ghi, 1.0)
         mid = jnp.clip(mid, lo, hi)
         behind = gap(mid)[0] <= 0
-        lo, hi = jnp.where(behind, lo, mid), jnp.where(behind, mid, hi)
+        return jnp.where(behind, lo, mid), jnp.where(behind, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, 2, secant, (lo, hi))
     s = jnp.where(found, hi, distance)
-    q = gap(s)[1]
+    q = _project_pixels(camera, surface + direction * s[..., None])
     return q[..., 0], q[..., 1], s
 
 
-def _water(camera, height, faces, iors, scene_rgb, g, reflection, plan: Plan, sun_dir, budget):
-    """The water surface's colour `(H, W, 3)`, where it is the nearest thing seen, and the
-    rasteriser's overflow count. `faces`: the water mesh's `(2(N−1)², 3)` triangles (an
-    argument, not a constant: large constants slow XLA's compilation down)."""
-    vertices = grid_vertices(height)
-    normals = jc.normals(height).reshape(-1, 3)
-    frags = rasterize(camera, vertices, faces, max_rows=budget[0], max_fragments=budget[1])
-    surface = interpolate(vertices, faces, frags)
-    n_up = shade.normalize(interpolate(normals, faces, frags))
-    visible = frags.covered & (frags.depth < g.depth)
-    view = -_to_eye(camera, surface)
-    dist_scene = jnp.linalg.norm(g.point - surface, axis=-1)
-    dist_scene = jnp.where(g.covered, dist_scene, 2.0)
-    dist_eye = jnp.linalg.norm(surface - camera.eye, axis=-1)[..., None]
+def _project_pixels(camera: Camera, points):
+    return clip_to_pixels(camera, project(camera, points))
+
+
+def _sample(texels, camera, px, py):
+    """Bilinear samples `(…, C)` of an image's `texels` `(H·W, C)`; the taps are materialised
+    once (XLA CPU would recompute them into each of the four gathers)."""
+    w, h = camera.width, camera.height
+    taps = once(lambda a, b: shade.bilinear_taps(w, h, a, b)[:3], px, py)
+    return shade.sample_taps(texels, (*taps, int(w > 1), w * int(h > 1)))
+
+
+def _water(camera, height, iors, scene_texels, st: StaticPass, reflection, plan: Plan, sun_dir):
+    """The water surface's colour `(H, W, 3)` and where it is the nearest thing seen `(H, W)`.
+
+    Each pixel's ray meets the heightfield (`render.heightfield`: no triangles); its normal
+    from the heights' interpolated slopes; `reflection` the premultiplied texture `(H·W, 4)`."""
+    n_grid = height.shape[0]
+
+    def geometry(height, origin, direction, span):
+        t, hit = heightfield.intersect(height, origin, direction, span=span)
+        surface = origin + t[..., None] * direction
+        n_up = heightfield.surface_normal(heightfield.slope_table(height), n_grid, surface[..., 0], surface[..., 2])
+        return t, hit, surface, n_up
+
+    # Each stage's result is materialised once: XLA CPU would fuse (and repeat) the gathers
+    # behind it into every consumer.
+    t, hit, surface, n_up = once(geometry, height, st.origin, st.direction, st.span)
+    visible = hit & (t < st.t_scene)
+    view = st.direction
+    dist_scene = jnp.where(jnp.isfinite(st.t_scene), shade.norm(st.point - surface)[..., 0], 2.0)
     mid = iors[len(iors) // 2]
     # Reflection: at the viewport position pushed along the normal (the paper's heuristic).
-    w = camera.width
     pix = _project_pixels(camera, surface)
-    offset = 0.08 * w
+    offset = 0.08 * camera.width
     rx, ry = pix[..., 0] + offset * n_up[..., 0], pix[..., 1] + offset * n_up[..., 2]
     if plan.view == "above":
         n = n_up
@@ -222,65 +343,56 @@ def _water(camera, height, faces, iors, scene_rgb, g, reflection, plan: Plan, su
         if reflection is None:
             reflected = sky
         else:
-            rgb, mask = reflection
-            seen = shade.sample_bilinear(mask[..., None].astype(rgb.dtype), rx, ry)
-            reflected = shade.sample_bilinear(rgb, rx, ry) * seen + sky * (1 - seen)
+            r = once(lambda a, b: _sample(reflection, camera, a, b), rx, ry)
+            reflected = r[..., :3] + sky * (1 - r[..., 3:])
+        depth_texels = st.depth.reshape(-1, 1)
         channels = []
         for c, ior in enumerate(iors):
-            t, _ = shade.refract(view, n, ior)
-            px, py, travelled = _refract_sample(camera, scene_rgb, g.depth, surface, t, dist_scene,
-                                                plan.refraction)
-            sample = shade.sample_bilinear(scene_rgb, px, py)
-            sample = shade.water_tint(sample, travelled[..., None])
-            channels.append(sample if len(iors) == 1 else sample[..., c:c + 1])
-        refracted = channels[0] if len(iors) == 1 else jnp.concatenate(channels, -1)
+            t_dir, _ = shade.refract(view, n, ior)
+            px, py, travelled = _refract_sample(camera, depth_texels, surface, t_dir, dist_scene, plan.refraction)
+            sample = once(lambda a, b: _sample(scene_texels, camera, a, b), px, py)
+            sample = sample if len(iors) == 1 else sample[..., c:c + 1]
+            keep = jnp.exp(-jnp.asarray(shade.WATER_ABSORPTION) * travelled[..., None])
+            if len(iors) > 1:
+                keep = keep[..., c:c + 1]
+            channels.append((sample, keep))
+        sample = channels[0][0] if len(iors) == 1 else jnp.concatenate([a for a, _ in channels], -1)
+        keep = channels[0][1] if len(iors) == 1 else jnp.concatenate([b for _, b in channels], -1)
+        refracted = sample * keep + jnp.asarray(shade.WATER_COLOR) * (1.0 - keep)  # `shade.water_tint`
         rgb = (1 - trans) * reflected + trans * refracted
     else:
         n = -n_up  # facing the camera below
         t_out, trans = shade.refract(view, n, 1.0 / mid)  # exactly 0 beyond the critical angle
         window = shade.sky(t_out, sun_dir)
-        rgb_r, mask = reflection
-        seen = shade.sample_bilinear(mask[..., None].astype(rgb_r.dtype), rx, ry)
+        r = once(lambda a, b: _sample(reflection, camera, a, b), rx, ry)
         under = jnp.asarray(shade.WATER_COLOR) * SUN * AMBIENT
-        reflected = shade.sample_bilinear(rgb_r, rx, ry) * seen + under * (1 - seen)
+        reflected = r[..., :3] + under * (1 - r[..., 3:])
         rgb = (1 - trans) * reflected + trans * window
-        rgb = shade.water_tint(rgb, dist_eye)
-    return rgb, visible, frags.overflow
+        rgb = shade.water_tint(rgb, t[..., None])
+    return rgb, visible
 
 
-def _frame(height, faces, scene, camera, mesh, above, maps, iors, t_flat, frame, plan: Plan, budgets):
-    """The planned passes; `budgets` (static): rasteriser budgets of the scene, mirrored and
-    water passes. **Returns:** `(rgb, overflow)`, overflow > 0 when a budget was too small."""
-    g, overflow = gbuffer(camera, mesh, scene, budgets[0])
-    scene_rgb = shade_scene(g, camera, scene, frame, maps, t_flat)
-    sun_dir = jnp.stack(frame.l)
-    # The sky behind everything (from below: the deep water colour).
-    jj, ii = jnp.meshgrid(jnp.arange(camera.width) + 0.5, jnp.arange(camera.height) + 0.5)
-    _, rays = pixel_ray(camera, jj, ii)
-    if plan.view == "above":
-        background = shade.sky(rays, sun_dir)
-        scene_rgb = jnp.where(g.covered[..., None], scene_rgb, background)
-    else:
-        dist = jnp.linalg.norm(g.point - camera.eye, axis=-1)[..., None]
-        deep = jnp.asarray(shade.WATER_COLOR) * SUN * AMBIENT
-        scene_rgb = jnp.where(g.covered[..., None], shade.water_tint(scene_rgb, dist), deep)
+def _frame(height, maps, st: StaticPass, camera, iors, t_flat, sun_dir, plan: Plan):
+    """The planned per-frame passes on top of the camera's `StaticPass`: `(H, W, 3)` linear RGB."""
+    scene_rgb = light_scene(st.light, maps, t_flat)
+    scene_rgb = jnp.where(jnp.isfinite(st.t_scene)[..., None], scene_rgb, st.background)
     # Materialise what later passes sample (XLA CPU would otherwise fuse the whole shading into
-    # every bilinear tap that reads it, recomputing it a dozen times; see `jaxcaustics._kernels`).
-    valid = jnp.isfinite(height[0, 0])
-    scene_rgb = materialized(lambda x: x, valid, scene_rgb)
-    reflection = None
-    if plan.reflection:
-        mirrored = mirror(camera)
-        gm, over = gbuffer(mirrored, above if plan.view == "above" else mesh, scene, budgets[1])
-        overflow = overflow + over
-        keep = gm.covered & ((gm.point[..., 1] > 0) if plan.view == "above" else (gm.point[..., 1] < 0))
-        rgb = shade_scene(gm, mirrored, scene, frame, maps, t_flat)
-        reflection = materialized(lambda a, b: (a, b), valid, rgb, keep)
-    water_rgb, visible, over = _water(camera, height, faces, iors, scene_rgb, g, reflection, plan, sun_dir, budgets[2])
-    return jnp.where(visible[..., None], water_rgb, scene_rgb), overflow + over
+    # every bilinear tap that reads it; see `render._once`).
+    scene_rgb = once(lambda x: x, scene_rgb)
+    reflection = st.reflection
+    if plan.reflection and plan.view == "below":
+        terms, seen = st.reflection
+        rgb = light_scene(terms, maps, t_flat) * seen
+        reflection = once(lambda a: a, jnp.concatenate([rgb, seen], -1).reshape(-1, 4))
+    if not plan.reflection:
+        reflection = None
+    water_rgb, visible = _water(camera, height, iors, scene_rgb.reshape(-1, 3), st, reflection, plan, sun_dir)
+    return jnp.where(visible[..., None], water_rgb, scene_rgb)
 
 
-_frame_jit = jax.jit(_frame, static_argnames=("plan", "budgets"))
+frame_pass = jax.jit(_frame, static_argnames=("plan",))
+"""`frame_pass(height, maps, static, camera, iors, t_flat, sun_dir, plan)` → `(H, W, 3)`: the
+per-frame passes (scene lighting, reflection from below, water, refraction, composite)."""
 
 
 def _budget(needed: tuple[int, int]) -> tuple[int, int]:
@@ -332,7 +444,7 @@ class Renderer:
             raise TypeError("chromatic and skip must be bools")
         self._camera = default_camera(view) if camera is None else camera
         self._budgets = None
-        self._faces: dict = {}
+        self._static = None
         eye_y = float(self.camera.eye[1])
         if (view == "above") != (eye_y > 0):
             raise ValueError(f"view={view!r} needs the camera {'above' if view == 'above' else 'below'} "
@@ -362,26 +474,46 @@ class Renderer:
     def _ior_arg(self):
         return jnp.asarray(self.iors if self.chromatic else self.iors[0])
 
-    def _water_faces(self, n: int) -> jnp.ndarray:
-        """The `(n, n)` water mesh's triangles, built once per grid size."""
-        if n not in self._faces:
-            self._faces[n] = jnp.asarray(grid_faces(n))
-        return self._faces[n]
-
-    def _work(self, height):
-        """Budgets `(scene, mirrored, water)` for the current camera and water."""
+    def _work(self):
+        """Rasteriser budgets `(scene, mirrored)` for the current camera."""
         from .raster import work_needed
 
         def need(camera, vertices, faces):
             return _budget(work_needed(project(camera, vertices), faces, width=camera.width,
                                        height=camera.height))
 
-        vertices, faces = grid_mesh(height)
         mirrored = mirror(self.camera)
         reflected = self.above if self.view == "above" else self.mesh
         return (need(self.camera, self.mesh.vertices, self.mesh.faces),
-                need(mirrored, reflected.vertices, reflected.faces),
-                need(self.camera, vertices, faces))
+                need(mirrored, reflected.vertices, reflected.faces))
+
+    def _camera_key(self):
+        c = self.camera
+        return (c.kind, c.width, c.height) + tuple(np.asarray(a).tobytes() for a in (c.eye, c.rotation, c.scale, c.near, c.far))
+
+    def static(self, plan: Plan, water: int, timings: dict | None = None) -> StaticPass:
+        """The camera's `StaticPass` for an `(water, water)` grid (cached until the camera
+        changes; its rasteriser budgets re-measured when outgrown)."""
+        key = (self._camera_key(), plan.reflection, water)
+        if self._static is not None and self._static[0] == key:
+            return self._static[1]
+        t0 = time.perf_counter()
+        if self._budgets is None:
+            self._budgets = self._work()
+        maps_shape = (int(self.scene.n_receivers), self.resolution)
+        args = (self.camera, self.scene, self.mesh, self.above, self._frame, maps_shape)
+        kw = dict(view=self.view, reflection=plan.reflection, water=int(water))
+        st = static_pass(*args, **kw, budgets=self._budgets)
+        if int(st.overflow):  # the camera moved beyond the budgets: measure, redo
+            self._budgets = self._work()
+            st = static_pass(*args, **kw, budgets=self._budgets)
+            assert not int(st.overflow), "rasteriser budgets from work_needed overflowed"
+        if timings is not None:
+            jax.block_until_ready(st)
+            timings["static"] = 1e3 * (time.perf_counter() - t0)
+        self._static = (key, st)
+        self.passes_run.update(["static (per camera)"])
+        return st
 
     @property
     def camera(self) -> Camera:
@@ -417,7 +549,9 @@ class Renderer:
         """Render the water `height` `(N, N)` (world units): linear RGB `(H, W, 3)`.
 
         With a `timings` dict, the passes are run one after the other to completion and their
-        wall times (milliseconds: `"caustics"`, `"frame"`) are stored in it."""
+        wall times (milliseconds) are stored in it: `"caustics"` (the light maps), `"static"`
+        (only when the camera changed: G-buffers and their fixed shading, `StaticPass`) and
+        `"frame"` (everything per frame after the light maps)."""
         jc.surface.check_lit_surface(height, self.scene.floor_clearance() if self.scene.pool else None,
                                      np.asarray(self.scene.light_dir))
         height = jnp.asarray(height)
@@ -431,18 +565,10 @@ class Renderer:
         if timings is not None:
             jax.block_until_ready(maps)
             timings["caustics"] = 1e3 * (time.perf_counter() - t0)
+        st = self.static(plan, height.shape[0], timings)
         t1 = time.perf_counter()
         iors = tuple(jnp.asarray(i, height.dtype) for i in self.iors)
-        faces = self._water_faces(height.shape[0])
-        args = (height, faces, self.scene, self.camera, self.mesh, self.above, maps, iors, self._t_flat,
-                self._frame)
-        if self._budgets is None:
-            self._budgets = self._work(height)
-        rgb, overflow = _frame_jit(*args, plan=plan, budgets=self._budgets)
-        if int(overflow):  # the camera or the waves moved beyond the budgets: measure, redo
-            self._budgets = self._work(height)
-            rgb, overflow = _frame_jit(*args, plan=plan, budgets=self._budgets)
-            assert not int(overflow), "rasteriser budgets from work_needed overflowed"
+        rgb = frame_pass(height, maps, st, self.camera, iors, self._t_flat, jnp.stack(self._frame.l), plan=plan)
         if timings is not None:
             rgb.block_until_ready()
             timings["frame"] = 1e3 * (time.perf_counter() - t1)

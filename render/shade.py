@@ -21,13 +21,21 @@ WATER_COLOR = (0.02, 0.12, 0.16)
 
 
 def dot(a, b):
-    """`a · b` over the last axis, keeping it: `(…, 1)`."""
-    return jnp.sum(a * b, axis=-1, keepdims=True)
+    """`a · b` over the last axis (of length 3), keeping it: `(…, 1)`.
+
+    Written out per component: on XLA CPU a reduction over a minor axis of 3 is ~3× slower."""
+    a, b = jnp.broadcast_arrays(a, b)
+    return a[..., 0:1] * b[..., 0:1] + a[..., 1:2] * b[..., 1:2] + a[..., 2:3] * b[..., 2:3]
+
+
+def norm(v):
+    """`|v|` over the last axis (of length 3), keeping it: `(…, 1)`."""
+    return jnp.sqrt(dot(v, v))
 
 
 def normalize(v):
     """`v / |v|` over the last axis (zero vectors stay zero)."""
-    n = jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
+    n = norm(v)
     return v / jnp.where(n > 0, n, 1.0)
 
 
@@ -99,6 +107,34 @@ def sky(direction, sun_dir, *, zenith=(0.25, 0.45, 0.85), horizon=(0.75, 0.85, 0
     return base + jnp.asarray(sun) * disc * (up >= 0)
 
 
+def bilinear_taps(width: int, height: int, px, py):
+    """Where a bilinear sample of a `(height, width)` image at continuous pixel coordinates
+    `(px, py)` (…,) reads: pixel `[i, j]`'s centre is `(j + 0.5, i + 0.5)`; edges are clamped.
+
+    **Returns:** `(index, fx, fy, step_x, step_y)`: `(…)` int32 flat index `i·width + j` of the
+    top-left texel, the fractions `(…)` towards the next column and row, and the static flat
+    offsets of that column and row (0 on a one-texel axis). See `sample_taps`.
+    """
+    x = jnp.clip(px - 0.5, 0.0, width - 1.0)
+    y = jnp.clip(py - 0.5, 0.0, height - 1.0)
+    x0 = jnp.clip(jnp.floor(x), 0, max(width - 2, 0)).astype(jnp.int32)
+    y0 = jnp.clip(jnp.floor(y), 0, max(height - 2, 0)).astype(jnp.int32)
+    return y0 * width + x0, x - x0, y - y0, int(width > 1), width * int(height > 1)
+
+
+def sample_taps(texels, taps):
+    """Bilinear samples of `texels` `(H·W, C)` (an image's rows, flattened) at `bilinear_taps`.
+
+    Four row gathers (on XLA CPU a gather of a few contiguous floats costs about one scalar
+    gather). **Returns:** (…, C).
+    """
+    k, fx, fy, sx, sy = taps
+    fx, fy = fx[..., None], fy[..., None]
+    top = texels[k] * (1 - fx) + texels[k + sx] * fx
+    bottom = texels[k + sy] * (1 - fx) + texels[k + sy + sx] * fx
+    return top * (1 - fy) + bottom * fy
+
+
 def sample_bilinear(image, px, py):
     """Sample an `(H, W, C)` image at continuous pixel coordinates (…,) with bilinear
     weights; pixel `[i, j]`'s centre is `(px, py) = (j + 0.5, i + 0.5)`; edges are clamped.
@@ -106,14 +142,4 @@ def sample_bilinear(image, px, py):
     **Returns:** (…, C). Differentiable in the image and (piecewise) in the coordinates.
     """
     h, w = image.shape[0], image.shape[1]
-    x = jnp.clip(px - 0.5, 0.0, w - 1.0)
-    y = jnp.clip(py - 0.5, 0.0, h - 1.0)
-    x0 = jnp.clip(jnp.floor(x), 0, max(w - 2, 0)).astype(jnp.int32)
-    y0 = jnp.clip(jnp.floor(y), 0, max(h - 2, 0)).astype(jnp.int32)
-    fx = (x - x0)[..., None]
-    fy = (y - y0)[..., None]
-    x1 = jnp.minimum(x0 + 1, w - 1)
-    y1 = jnp.minimum(y0 + 1, h - 1)
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy
+    return sample_taps(image.reshape(h * w, -1), bilinear_taps(w, h, px, py))

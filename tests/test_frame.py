@@ -147,6 +147,27 @@ def test_shading_gradients_against_finite_differences(pool):
     check_grads64(jax.jit(f), (g.albedo, maps))
 
 
+def test_static_pass_runs_once_per_camera(pool):
+    # What only the scene, light and camera fix (G-buffers, their shading terms, the reflection
+    # from above) is computed once per camera; a new camera recomputes it and changes the picture.
+    key = "static (per camera)"
+    pool(waves())
+    runs = pool.passes_run[key]
+    a = np.asarray(pool(waves(0.02)))
+    pool.camera = default_camera("above", SIZE, SIZE)  # equal values: still cached
+    pool(waves())
+    assert pool.passes_run[key] == runs
+    original = pool.camera
+    pool.camera = render.look_at((0.4, 2.0, 2.1), (0.0, -0.5, -0.3), fov_y_deg=45.0, width=SIZE, height=SIZE)
+    try:
+        b = np.asarray(pool(waves(0.02)))
+        assert pool.passes_run[key] == runs + 1
+        assert np.abs(a - b).mean() > 0.01
+    finally:
+        pool.camera = original
+    np.testing.assert_array_equal(np.asarray(pool(waves(0.02))), a)
+
+
 def test_render_frame_is_the_renderer():
     # The one-call form with chromatic aberration (three samples) on the default scene.
     rgb = np.asarray(render_frame(waves(), None, default_camera("above", SIZE, SIZE), caustic_resolution=R))

@@ -372,3 +372,58 @@ def test_new_camera_or_vertices_do_not_recompile():
     frag = render.rasterize(other, verts + 0.05, faces)
     assert render.rasterize._cache_size() == before
     assert np.asarray(frag.covered).sum() > 100
+
+
+# ----------------------------------------------------------------------------- heightfield rays
+# The water surface is ray-cast per pixel (`render.heightfield`) instead of rasterised.
+
+
+def _rays(n_side=24, eye=(0.3, 2.0, 1.6)):
+    cam = render.look_at(eye, (0.0, 0.0, -0.1), fov_y_deg=50.0, width=n_side, height=n_side)
+    jj, ii = jnp.meshgrid(jnp.arange(n_side) + 0.5, jnp.arange(n_side) + 0.5)
+    return render.pixel_ray(cam, jj, ii)
+
+
+def test_heightfield_hits_a_tilted_plane_exactly():
+    # A plane is its own bilinear interpolant: hits, and normals away from the border, are exact.
+    n = 16
+    x, z = np.meshgrid(-1 + (np.arange(n) + 0.5) * 2 / n, -1 + (np.arange(n) + 0.5) * 2 / n)
+    a, b, c = 0.05, -0.03, 0.01
+    height = jnp.asarray(a * x + b * z + c)
+    origin, direction = _rays()
+    t, hit = render.heightfield.intersect(height, origin, direction)
+    o, d = np.asarray(origin), np.asarray(direction)
+    # Ray–plane y = a x + b z + c: (o + t d)·(−a, 1, −b) = c.
+    normal = np.array([-a, 1.0, -b])
+    t_exact = (c - o @ normal) / (d @ normal)
+    p = o + t_exact[..., None] * d
+    edge = 1 - 1 / n
+    inside = (np.abs(p[..., 0]) <= edge) & (np.abs(p[..., 2]) <= edge)
+    assert np.array_equal(np.asarray(hit)[inside], np.ones(inside.sum(), bool))
+    assert not np.asarray(hit)[(np.abs(p[..., 0]) > edge + 0.02) | (np.abs(p[..., 2]) > edge + 0.02)].any()
+    np.testing.assert_allclose(np.asarray(t)[inside], t_exact[inside], rtol=1e-9)
+    interior = (np.abs(p[..., 0]) < edge - 2 / n) & (np.abs(p[..., 2]) < edge - 2 / n)
+    got = render.heightfield.surface_normal(render.heightfield.slope_table(height), n, p[..., 0], p[..., 2])
+    np.testing.assert_allclose(np.asarray(got)[interior], np.broadcast_to(normal / np.linalg.norm(normal),
+                                                                           (interior.sum(), 3)), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("eye", [(0.3, 2.0, 1.6), (0.2, -0.6, 0.5)])
+def test_heightfield_hit_is_the_first_crossing_of_waves(eye):
+    # Seen from above and from below: the hit lies on the surface, and the ray does not cross
+    # the surface anywhere before it (densely sampled).
+    n = 24
+    x, z = np.meshgrid(-1 + (np.arange(n) + 0.5) * 2 / n, -1 + (np.arange(n) + 0.5) * 2 / n)
+    height = jnp.asarray(0.02 * np.cos(7 * x + 1) * np.cos(5 * z))
+    origin, direction = _rays(eye=eye)
+    t, hit = render.heightfield.intersect(height, origin, direction)
+    t, hit, o, d = (np.asarray(a) for a in (t, hit, origin, direction))
+    assert hit.sum() > 100
+    p = o + t[..., None] * d
+    surf = np.asarray(render.heightfield.surface_height(height, p[..., 0], p[..., 2]))
+    np.testing.assert_allclose(p[..., 1][hit], surf[hit], atol=1e-9)
+    s = t[..., None] * np.linspace(0.0, 0.995, 400)
+    q = o[..., None, :] + s[..., None] * d[..., None, :]
+    gap = q[..., 1] - np.asarray(render.heightfield.surface_height(height, q[..., 0], q[..., 2]))
+    start = np.sign(gap[..., :1])
+    assert np.all((np.sign(gap) == start)[hit])
