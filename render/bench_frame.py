@@ -93,11 +93,11 @@ def main(args) -> int:
     static = lambda: frame.static_pass(cam, scene, r.mesh, r.above, r._frame, maps_shape, view="above",
                                        reflection=plan.reflection, budgets=r._budgets, water=n)
     row("static: G-buffers, lighting terms, reflection (per camera)", *_timed(static, repeats))
-    st = static()
+    st = r.static(plan, n)  # with the water's rays compacted to the pixels that can see water
     light = jax.jit(frame.light_scene)
     row("scene lighting (light maps × fixed terms)", *_timed(lambda: light(st.light, maps, r._t_flat), repeats))
     cast = jax.jit(heightfield.intersect)
-    row("water ray-cast (heightfield hits)", *_timed(lambda: cast(h, st.origin, st.direction), repeats))
+    row("water ray-cast (heightfield hits)", *_timed(lambda: cast(h, st.rays.origin, st.rays.direction), repeats))
     per_frame = lambda: frame.frame_pass(h, maps, st, cam, iors, r._t_flat, sun, plan=plan)
     row("per frame: lighting, water, refraction ×3, composite", *_timed(per_frame, repeats))
 

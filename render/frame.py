@@ -57,6 +57,10 @@ SUN = 1.8
 AMBIENT = 0.12
 """Skylight reaching every surface, as a fraction of the sun."""
 
+WATER_BOUND = 0.25
+"""Heights (world units) within which the water pass traces only the pixels that can see water
+of `|h| ≤ WATER_BOUND` (a list fixed per camera); higher waves trace every pixel."""
+
 MARCH_STEPS = 16
 """Screen-space steps of the `"march"` refraction (then two secant refinements)."""
 
@@ -186,13 +190,31 @@ def shade_scene(g: GBuffer, camera: Camera, scene: Scene, frame, maps, t_flat):
     return light_scene(terms, maps, t_flat)
 
 
+class WaterRays(eqx.Module):
+    """The pixel rays the water pass traces: all `(H, W)` pixels (`pixels=None`), or the `(M,)`
+    flat pixel indices `pixels` that can see water (`compact_rays`) with `(M, …)` fields.
+
+    - `origin`, `direction`: the rays (unit directions); `span`: where they cross the prism
+      over the water's square (`heightfield.square_span`).
+    - `point`, `t_scene`: the scene point each ray meets and its ray distance (`inf`: none).
+    """
+
+    pixels: object
+    origin: jnp.ndarray
+    direction: jnp.ndarray
+    span: tuple
+    point: jnp.ndarray
+    t_scene: jnp.ndarray
+
+
 class StaticPass(eqx.Module):
     """What a frame needs that only the scene, the light and the camera determine (computed
     once per camera by `static_pass`; `(H, W, …)` per pixel).
 
-    - `origin`, `direction`: the pixel rays (unit directions); `span`: where they cross the
-      prism over the water's square (`heightfield.square_span`, for an `(n, n)` grid).
-    - `point`, `t_scene`: the scene point each pixel sees and its ray distance (`inf`: none).
+    - `rays`: the `WaterRays` of the water pass; `candidate` `(H, W)` bool: the pixels whose
+      ray crosses the box over the water's square, `|y| ≤ WATER_BOUND`, before meeting the
+      scene (no other pixel can show water that stays within the bound).
+    - `covered`: `(H, W)` bool, where the scene is seen.
     - `depth`: the scene's linear depth along the view axis (`camera.far` where none).
     - `light`: the scene's `SceneLight` (from below with the water's tint folded in).
     - `background`: the sky (from above) or the deep water's colour (from below).
@@ -202,11 +224,9 @@ class StaticPass(eqx.Module):
     - `overflow`: `()` rasteriser work beyond the budgets (0: complete).
     """
 
-    origin: jnp.ndarray
-    direction: jnp.ndarray
-    span: tuple
-    point: jnp.ndarray
-    t_scene: jnp.ndarray
+    rays: WaterRays
+    candidate: jnp.ndarray
+    covered: jnp.ndarray
     depth: jnp.ndarray
     light: SceneLight
     background: jnp.ndarray
@@ -249,7 +269,24 @@ def _static_pass(camera, scene, mesh, above, frame, maps_shape, view: str, refle
         else:  # the underwater scene, lit by the light maps per frame
             mirrored_light = (terms_m, seen[..., None].astype(origin.dtype))
     span = heightfield.square_span(water, origin, direction)
-    return StaticPass(origin, direction, span, g.point, t_scene, lin, terms, background, mirrored_light, overflow)
+    below, above_ = heightfield.slab_span(origin, direction, -WATER_BOUND, WATER_BOUND)
+    enter, leave = jnp.maximum(span[0], below), jnp.minimum(span[1], above_)
+    candidate = (leave > enter) & (t_scene > enter)
+    rays = WaterRays(None, origin, direction, span, g.point, t_scene)
+    return StaticPass(rays, candidate, g.covered, lin, terms, background, mirrored_light, overflow)
+
+
+@jax.jit
+def compact_rays(rays: WaterRays, pixels) -> WaterRays:
+    """The `WaterRays` of the flat pixel indices `pixels` `(M,)` int32 only."""
+    take = lambda a: a.reshape((-1,) + a.shape[2:])[pixels]
+    return WaterRays(pixels, take(rays.origin), take(rays.direction), tuple(take(a) for a in rays.span),
+                     take(rays.point), take(rays.t_scene))
+
+
+def _bucket(m: int) -> int:
+    """`m` rounded up on a grid of ratio 2^(1/4) (shapes that rarely change as a camera moves)."""
+    return max(64, int(np.ceil(2 ** (np.ceil(4 * np.log2(max(m, 1))) / 4))))
 
 
 static_pass = jax.jit(_static_pass, static_argnames=("maps_shape", "view", "reflection", "budgets", "water"))
@@ -313,11 +350,13 @@ def _sample(texels, camera, px, py):
 
 
 def _water(camera, height, iors, scene_texels, st: StaticPass, reflection, plan: Plan, sun_dir):
-    """The water surface's colour `(H, W, 3)` and where it is the nearest thing seen `(H, W)`.
+    """The water surface's colour `(…, 3)` and where it is the nearest thing seen `(…)`, at the
+    pixels of `st.rays` (`(H, W)` or `(M,)`).
 
     Each pixel's ray meets the heightfield (`render.heightfield`: no triangles); its normal
     from the heights' interpolated slopes; `reflection` the premultiplied texture `(H·W, 4)`."""
     n_grid = height.shape[0]
+    rays = st.rays
 
     def geometry(height, origin, direction, span):
         t, hit = heightfield.intersect(height, origin, direction, span=span)
@@ -327,10 +366,10 @@ def _water(camera, height, iors, scene_texels, st: StaticPass, reflection, plan:
 
     # Each stage's result is materialised once: XLA CPU would fuse (and repeat) the gathers
     # behind it into every consumer.
-    t, hit, surface, n_up = once(geometry, height, st.origin, st.direction, st.span)
-    visible = hit & (t < st.t_scene)
-    view = st.direction
-    dist_scene = jnp.where(jnp.isfinite(st.t_scene), shade.norm(st.point - surface)[..., 0], 2.0)
+    t, hit, surface, n_up = once(geometry, height, rays.origin, rays.direction, rays.span)
+    visible = hit & (t < rays.t_scene)
+    view = rays.direction
+    dist_scene = jnp.where(jnp.isfinite(rays.t_scene), shade.norm(rays.point - surface)[..., 0], 2.0)
     mid = iors[len(iors) // 2]
     # Reflection: at the viewport position pushed along the normal (the paper's heuristic).
     pix = _project_pixels(camera, surface)
@@ -375,7 +414,7 @@ def _water(camera, height, iors, scene_texels, st: StaticPass, reflection, plan:
 def _frame(height, maps, st: StaticPass, camera, iors, t_flat, sun_dir, plan: Plan):
     """The planned per-frame passes on top of the camera's `StaticPass`: `(H, W, 3)` linear RGB."""
     scene_rgb = light_scene(st.light, maps, t_flat)
-    scene_rgb = jnp.where(jnp.isfinite(st.t_scene)[..., None], scene_rgb, st.background)
+    scene_rgb = jnp.where(st.covered[..., None], scene_rgb, st.background)
     # Materialise what later passes sample (XLA CPU would otherwise fuse the whole shading into
     # every bilinear tap that reads it; see `render._once`).
     scene_rgb = once(lambda x: x, scene_rgb)
@@ -386,8 +425,13 @@ def _frame(height, maps, st: StaticPass, camera, iors, t_flat, sun_dir, plan: Pl
         reflection = once(lambda a: a, jnp.concatenate([rgb, seen], -1).reshape(-1, 4))
     if not plan.reflection:
         reflection = None
-    water_rgb, visible = _water(camera, height, iors, scene_rgb.reshape(-1, 3), st, reflection, plan, sun_dir)
-    return jnp.where(visible[..., None], water_rgb, scene_rgb)
+    flat = scene_rgb.reshape(-1, 3)
+    water_rgb, visible = _water(camera, height, iors, flat, st, reflection, plan, sun_dir)
+    pixels = st.rays.pixels
+    if pixels is None:
+        return jnp.where(visible[..., None], water_rgb, scene_rgb)
+    # Only the candidate pixels can show water (padding repeats one of them: same values).
+    return flat.at[pixels].set(jnp.where(visible[..., None], water_rgb, flat[pixels])).reshape(scene_rgb.shape)
 
 
 frame_pass = jax.jit(_frame, static_argnames=("plan",))
@@ -491,12 +535,16 @@ class Renderer:
         c = self.camera
         return (c.kind, c.width, c.height) + tuple(np.asarray(a).tobytes() for a in (c.eye, c.rotation, c.scale, c.near, c.far))
 
-    def static(self, plan: Plan, water: int, timings: dict | None = None) -> StaticPass:
+    def static(self, plan: Plan, water: int, timings: dict | None = None, *, bounded: bool = True) -> StaticPass:
         """The camera's `StaticPass` for an `(water, water)` grid (cached until the camera
-        changes; its rasteriser budgets re-measured when outgrown)."""
+        changes; its rasteriser budgets re-measured when outgrown). `bounded`: for water within
+        `|h| ≤ WATER_BOUND`, whose pass traces only the pixels that can see such water."""
         key = (self._camera_key(), plan.reflection, water)
-        if self._static is not None and self._static[0] == key:
-            return self._static[1]
+        if self._static is None or self._static[0] != key:
+            self._static = (key, self._static_pass(plan, water, timings))
+        return self._static[1][1 if bounded else 0]
+
+    def _static_pass(self, plan: Plan, water: int, timings: dict | None):
         t0 = time.perf_counter()
         if self._budgets is None:
             self._budgets = self._work()
@@ -508,10 +556,15 @@ class Renderer:
             self._budgets = self._work()
             st = static_pass(*args, **kw, budgets=self._budgets)
             assert not int(st.overflow), "rasteriser budgets from work_needed overflowed"
+        # The water pass traces only the pixels that can see water (a static list per camera,
+        # padded to a bucket size by repeating one of them).
+        pixels = np.flatnonzero(np.asarray(st.candidate))
+        pixels = np.resize(pixels if pixels.size else np.zeros(1, np.int64), _bucket(pixels.size))
+        compact = eqx.tree_at(lambda s: s.rays, st, compact_rays(st.rays, jnp.asarray(pixels, jnp.int32)))
+        st = (st, compact)
         if timings is not None:
             jax.block_until_ready(st)
             timings["static"] = 1e3 * (time.perf_counter() - t0)
-        self._static = (key, st)
         self.passes_run.update(["static (per camera)"])
         return st
 
@@ -565,7 +618,8 @@ class Renderer:
         if timings is not None:
             jax.block_until_ready(maps)
             timings["caustics"] = 1e3 * (time.perf_counter() - t0)
-        st = self.static(plan, height.shape[0], timings)
+        bounded = float(np.max(np.abs(np.asarray(height)))) <= WATER_BOUND
+        st = self.static(plan, height.shape[0], timings, bounded=bounded)
         t1 = time.perf_counter()
         iors = tuple(jnp.asarray(i, height.dtype) for i in self.iors)
         rgb = frame_pass(height, maps, st, self.camera, iors, self._t_flat, jnp.stack(self._frame.l), plan=plan)

@@ -74,6 +74,11 @@ def _span(o, d, lo, hi):
     return near, far
 
 
+def slab_span(origin, direction, lo, hi):
+    """Where rays `(…, 3)` enter and leave the slab `lo ≤ y ≤ hi`: `(t_in, t_out)` `(…)`."""
+    return _span(origin[..., 1], direction[..., 1], lo, hi)
+
+
 def square_span(n: int, origin, direction):
     """Where rays `(…, 3)` enter and leave the prism over the square `|x|, |z| ≤ 1 − 1/N` of an
     `(n, n)` grid's cell centres: `(t_in, t_out)` `(…)`, `t_in ≥ 0` (`t_out ≤ t_in`: missed).
@@ -128,7 +133,7 @@ def intersect(height, origin, direction, *, refine: int = REFINE, span=None):
         a_half = jnp.where(same_b & (side == -1), 0.5 * a_f, a_f)
         b_half = jnp.where(~same_b & (side == 1), 0.5 * b_f, b_f)
         return (jnp.where(same_b, a_t, t), jnp.where(same_b, a_half, ft),
-                jnp.where(same_b, t, b_t), jnp.where(same_b, ft, b_half), jnp.where(same_b, -1, 1))
+                jnp.where(same_b, t, b_t), jnp.where(same_b, ft, b_half), jnp.where(same_b, jnp.int32(-1), jnp.int32(1)))
 
     side = jnp.zeros(t_in.shape, jnp.int32)  # −1: b was replaced last, +1: a
     a_t, a_f, b_t, b_f, _ = jax.lax.fori_loop(0, refine, step, (t_in, a_f, t_out, b_f, side))
