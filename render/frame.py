@@ -12,7 +12,8 @@ Per frame (Jacobson & Stenkrona, after Renou), each pass a small function of the
 3. **reflection** — the scene above the water rendered from the camera mirrored about `y = 0`,
    sampled at the viewport position plus a normal-based offset (the paper's heuristic); the
    procedural sky where nothing is reflected. From below: the underwater scene, mirrored.
-4. **water** — the water mesh rasterised; per pixel the surface normal, the Fresnel reflectance,
+4. **water** — each pixel's ray meets the water's heightfield (`render.heightfield`: a few
+   regula falsi steps, no triangles); per pixel the surface normal, the Fresnel reflectance,
    and the refraction: three refracted rays (chromatic aberration) sampling the scene image
    where they meet the scene, under the paper's constant-distance assumption (`"constant"`: the
    distance to the scene behind the pixel) or by marching the scene's depth buffer
@@ -20,10 +21,15 @@ Per frame (Jacobson & Stenkrona, after Renou), each pass a small function of the
    inside Snell's window.
 5. **composite** — water where it is nearer than the scene, the scene elsewhere, the sky behind.
 
-`Renderer` holds what depends only on the scene, the light and the camera (the triangulated
-scene, the flat-water light map) and runs the planned passes (`render.planner`) in one jit per
-plan. `render_frame` is the one-call form. Output: linear RGB `(H, W, 3)`; tone mapping and
-sRGB happen only when writing 8-bit images (`render.output`).
+Only the water changes per frame. `static_pass` (one jit) computes once per camera what the
+scene, the light and the camera fix: both G-buffers (rasterised), the scene's shading split
+into fixed terms that the light maps scale (`SceneLight`: Phong is linear in the light), the
+reflection texture from above (lit by the sun directly), the pixel rays, and the list of pixels
+that can see water. `frame_pass` (one jit per plan) runs the per-frame passes on top of it.
+`Renderer` caches the static pass until the camera changes, and the flat-water light map, and
+counts the passes it runs (`render.planner`). `render_frame` is the one-call form. Output:
+linear RGB `(H, W, 3)`; tone mapping and sRGB happen only when writing 8-bit images
+(`render.output`).
 """
 
 from __future__ import annotations
@@ -452,8 +458,9 @@ def _budget(needed: tuple[int, int]) -> tuple[int, int]:
 
 
 class Renderer:
-    """Renders frames of one scene seen by one camera; caches what only the scene and the light
-    determine (the triangulated scene, the flat-water light map) and counts the passes it runs.
+    """Renders frames of one scene seen by one camera; caches what only the scene, the light and
+    the camera determine (the triangulated scene, the flat-water light map, the `StaticPass`)
+    and counts the passes it runs.
 
     **Arguments:**
 
