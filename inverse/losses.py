@@ -82,3 +82,55 @@ def saturate(image, level) -> jnp.ndarray:
     safe = jnp.where(on, level, 1.0)  # no inf inside: min's JVP multiplies tangents by masks
     clipped = jnp.minimum(image, safe * jnp.mean(jnp.minimum(image, safe)))
     return jnp.where(on, clipped, image)
+
+
+def pool(image: jnp.ndarray, factor: int) -> jnp.ndarray:
+    """Box average of `(..., R, R)` by an integer `factor` dividing `R`: `(..., R/f, R/f)`."""
+    if factor == 1:
+        return image
+    r = image.shape[-1]
+    if r % factor:
+        raise ValueError(f"factor must divide the image size {r}, got {factor}")
+    s = image.shape[:-2] + (r // factor, factor, r // factor, factor)
+    return jnp.mean(image.reshape(s), axis=(-3, -1))
+
+
+def multiscale_loss(image, target, levels: int = 1) -> jnp.ndarray:
+    """Sum over `levels` scales (`R, R/2, R/4, …`, box-averaged) of the brightness-independent
+    `loss` (scalar). Coarse levels see where light must go; level 1 is `loss` itself.
+
+    `levels` is static; scales that stop dividing `R` evenly, or fall below 4 pixels, are
+    left out. `image`, `target`: `(R, R)`.
+    """
+    image, target = _same_shape(image, target)
+    image, target = normalise(image), normalise(target)
+    r, total, f = image.shape[-1], 0.0, 1
+    for _ in range(max(int(levels), 1)):
+        if r % f or r // f < 4:
+            break
+        d = pool(image, f) - pool(target, f)
+        total = total + jnp.mean(d * d)
+        f *= 2
+    return total
+
+
+def flat_grain(image, target, *, window: int = 5, flat: float = 0.02) -> float:
+    """Grain of a fitted caustic where the target is flat: the RMS of `image − mean3×3(image)`
+    (both normalised to mean 1) over the pixels whose `window × window` neighbourhood of the
+    target varies by less than `flat` (standard deviation); NaN without flat pixels.
+
+    Salt-and-pepper noise across a logo's background scores high; a clean fit ~0.
+    """
+    from scipy.ndimage import uniform_filter
+
+    image, target = _same_shape(image, target)
+    a = np.asarray(image, np.float64)
+    b = np.asarray(target, np.float64)
+    a, b = a / max(a.mean(), 1e-12), b / max(b.mean(), 1e-12)
+    mean = uniform_filter(b, window, mode="reflect")
+    std = np.sqrt(np.maximum(uniform_filter(b * b, window, mode="reflect") - mean**2, 0.0))
+    mask = std < flat
+    if not mask.any():
+        return float("nan")
+    high = a - uniform_filter(a, 3, mode="reflect")
+    return float(np.sqrt(np.mean(high[mask] ** 2)))

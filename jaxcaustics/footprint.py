@@ -24,7 +24,10 @@ gather of the cotangent map per window pixel and elementwise products. For windo
 `UNROLL_TAPS` a side only `(M, M)` per-axis data (window start, rectangle ends, width) is
 materialised in a `lax.cond`, together with the flux, and each window pixel's weight and
 slopes are recomputed from it by exact arithmetic (bitwise the same in every copy XLA makes),
-in unrolled code: no loop, so no stacked loop residuals. Wider windows use `lax.scan`s
+in unrolled code: no loop, so no stacked loop residuals. The map itself gets each cell's
+`taps × taps` window in one scatter of whole windows (`_kernels.scatter_add_windows`,
+1.3–2× faster than `taps²` flat scatter-adds at 512² → 1536², where the map outgrows the
+cache); the tangent keeps the flat scatter-adds, whose transpose is cheaper. Wider windows use `lax.scan`s
 (compiles once for any window) over weights and slopes materialised in the conditional.
 """
 
@@ -35,7 +38,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._kernels import cell_corners, materialized, scatter_add
+from ._kernels import cell_corners, materialized, scatter_add, scatter_add_windows
 
 MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
@@ -200,14 +203,10 @@ def _index(az, ax, di: int, dj: int, r: int):
 
 def _unrolled(az, ax, flux, resolution: int, taps: int):
     r = resolution
-    rows = [_pixel(az, k, r) for k in range(taps)]
-    cols = [_pixel(ax, k, r) for k in range(taps)]
-    image = jnp.zeros((r * r,), flux.dtype)
-    for di in range(taps):
-        fz = flux * rows[di]
-        for dj in range(taps):
-            image = scatter_add(image, _index(az, ax, di, dj, r), fz * cols[dj])
-    return image.reshape(r, r)
+    rows = jnp.stack([_pixel(az, k, r) for k in range(taps)])
+    cols = jnp.stack([_pixel(ax, k, r) for k in range(taps)])
+    windows = (flux * rows)[:, None] * cols[None, :]
+    return scatter_add_windows(r, az[0], ax[0], windows)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
@@ -250,6 +249,9 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
         rows.append((w, sc * dcz + sw * drz))
         w, sc, sw = _pixel(ax, k, r, slopes=True)
         cols.append((w, sc * dcx + sw * drx))
+    # The tangent keeps one flat scatter-add per window pixel: its transpose (reverse mode)
+    # is then flat gathers and elementwise products; a window scatter's transpose, a window
+    # gather reduced over the window, measured 2× slower (256² and 512² → 1536²).
     dimage = jnp.zeros((r * r,), flux.dtype)
     for di, (wz, dwz) in enumerate(rows):
         fz = flux * wz
