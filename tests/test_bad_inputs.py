@@ -171,7 +171,7 @@ CASES = [
     ("fit-schedule-empty", lambda: fit(schedule=()), ValueError, "schedule must have at least one"),
     ("fit-schedule-str", lambda: fit(schedule="fine"), TypeError, "schedule"),
     ("fit-schedule-int", lambda: fit(schedule=16), TypeError, "schedule"),
-    ("fit-schedule-pair", lambda: fit(schedule=((16,),)), ValueError, "schedule[0] must be a (resolution, sigma) pair"),
+    ("fit-schedule-pair", lambda: fit(schedule=((16,),)), ValueError, "schedule[0] must be a (resolution, sigma[, factor]) tuple"),
     ("fit-schedule-res", lambda: fit(schedule=((16.5, 0.0),)), TypeError, "schedule[0] resolution"),
     ("fit-schedule-small", lambda: fit(schedule=((2, 0.0), (16, 0.0))), ValueError, "schedule[0] resolution must be an integer >= 4"),
     ("fit-schedule-sigma", lambda: fit(schedule=((16, -1.0),)), ValueError, "schedule[0] sigma must be >= 0"),

@@ -386,7 +386,7 @@ def test_unwritable_caustics_output_fails_before_work(tmp_path, capsys):
 
 def test_compile_cache_helper_opt_out_and_existing_folder(tmp_path, monkeypatch):
     """The command line turns JAX's persistent cache on in the user's cache folder, keeps a
-    folder already configured (here: the test suite's), and the opt-out leaves it alone."""
+    folder already configured, and the opt-out leaves it alone."""
     import jax
 
     from jaxcaustics import compile_cache
@@ -397,10 +397,14 @@ def test_compile_cache_helper_opt_out_and_existing_folder(tmp_path, monkeypatch)
     assert compile_cache.enable_compile_cache() is None
     monkeypatch.delenv(compile_cache.OPT_OUT)
     before = jax.config.jax_compilation_cache_dir
-    assert before  # tests/conftest.py configures one
-    assert compile_cache.enable_compile_cache() == type(tmp_path)(before)
-    assert jax.config.jax_compilation_cache_dir == before
-    assert not (tmp_path / "jaxcaustics").exists()  # nothing made when a folder is set
+    chosen = str(tmp_path / "chosen")
+    jax.config.update("jax_compilation_cache_dir", chosen)  # nothing compiles while it is set
+    try:
+        assert compile_cache.enable_compile_cache() == type(tmp_path)(chosen)
+        assert jax.config.jax_compilation_cache_dir == chosen
+        assert not (tmp_path / "jaxcaustics").exists()  # nothing made when a folder is set
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
 
 
 def test_fit_drops_auto_and_fit_time_options_parse():
