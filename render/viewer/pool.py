@@ -42,7 +42,10 @@ class Pool:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._changed = threading.Condition()
-        jax.block_until_ready(jc.step(self.state, self.params))  # compile before the first tick
+        # compile before the first tick and the first click (a click compiling under the
+        # lock would stall the simulation and every page's frames)
+        jax.block_until_ready(jc.step(self.state, self.params))
+        float(jnp.max(jnp.abs(jc.add_drop(self.state, (0.0, 0.0), 0.1, 0.0).height)))
 
     # -- changes ---------------------------------------------------------------------------
     def _bump(self) -> None:
