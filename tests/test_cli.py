@@ -308,11 +308,12 @@ def test_registry_lists_commands_and_benchmarks():
                           "caustics": "jaxcaustics.benchmarks.caustics:main",
                           "inverse": "inverse.bench:main",
                           "scene": "jaxcaustics.benchmarks.scene:main",
-                          "render": "render.bench_frame:main"}
+                          "render": "render.bench_frame:main",
+                          "design": "inverse.bench_design:main"}
     sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == {"simulate", "bench", "fit", "render", "view"}
     bench = next(a for a in sub.choices["bench"]._actions if a.dest == "what")
-    assert set(bench.choices) == {"water", "caustics", "inverse", "scene", "render"}
+    assert set(bench.choices) == {"water", "caustics", "inverse", "scene", "render", "design"}
 
 
 def test_broken_plugin_does_not_break_the_others(monkeypatch, capsys):
