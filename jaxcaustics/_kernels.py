@@ -74,22 +74,31 @@ _DN_WINDOWS = lax.ScatterDimensionNumbers(
 def scatter_add_windows(resolution: int, i0, j0, windows):
     """Add `(taps, taps)` windows into an `(R, R)` map at their top-left pixels `(i0, j0)`.
 
-    **Arguments:** static `resolution` R; `i0, j0`, int32 window origins (any shape `S`, any
-    values: windows lying wholly off the map are dropped, and the caller must zero the
-    window pixels past the map's edge); `windows`, `(taps, taps) + S` (row, column first:
-    the cells' arrays stay contiguous, so that derivatives reduce over the window pixels by
-    elementwise adds).
+    **Arguments:** static `resolution` R; `i0, j0`, int32 window origins (any shape `S`);
+    `windows`, `(taps, taps) + S` (row, column first: the cells' arrays stay contiguous, so
+    that derivatives reduce over the window pixels by elementwise adds). Where `taps ≤ R` the
+    origins must lie in `[0, R − taps]` (every window on the map; `footprint._axes` clamps
+    them so): the windows go straight into the map. Otherwise (tiny maps) any origins are
+    allowed: windows wholly off the map are dropped, and the caller must zero the window pixels
+    past the map's edge.
 
-    **Returns:** the `(R, R)` map. One scatter of whole windows, into a map padded by `taps`
-    on every side (so every window is in bounds) and cropped at the end: on XLA CPU about
-    twice as fast as `taps²` flat scatter-adds into a map that does not fit the cache, whose
-    cost grows with the map's size at a fixed number of cells (measured at 512² → 1536²).
+    **Returns:** the `(R, R)` map, from one scatter of whole windows: on XLA CPU about twice as
+    fast as `taps²` flat scatter-adds into a map that does not fit the cache, whose cost grows
+    with the map's size at a fixed number of cells (measured at 512² → 1536²). Scattering into
+    the map itself rather than into one padded by `taps` and cropped saves a pass over the map.
     """
     taps = windows.shape[0]
     r = resolution
+    updates = windows.reshape(taps, taps, -1)
+    if taps <= r:
+        start = jnp.stack([i0, j0], -1)
+        return lax.scatter_add(
+            jnp.zeros((r, r), windows.dtype), start.reshape(-1, 2), updates, _DN_WINDOWS,
+            indices_are_sorted=False, unique_indices=False,
+            mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        )
     pad = r + 2 * taps
     start = jnp.stack([jnp.clip(i0, -taps, r) + taps, jnp.clip(j0, -taps, r) + taps], -1)
-    updates = windows.reshape(taps, taps, -1)
     image = lax.scatter_add(
         jnp.zeros((pad, pad), windows.dtype), start.reshape(-1, 2), updates, _DN_WINDOWS,
         indices_are_sorted=False, unique_indices=False,

@@ -169,15 +169,28 @@ UNROLL_TAPS = 6
 """Windows up to this side are splatted by unrolled code (no loop-carried residuals)."""
 
 
-def _axes(px, pz, taps: int):
+def _axes(px, pz, taps: int, resolution: int):
     """Per axis (z, then x): window start (int32), rectangle ends, width and the slope of the
-    clipped width in the raw one, each `(M, M)`: all a window pixel's weight derives from."""
+    clipped width in the raw one, each `(M, M)`: all a window pixel's weight derives from.
+
+    Where the map is at least `taps` wide the window start is clamped into `[0, R − taps]`:
+    every window then lies on the map (no padded map to crop), and it still covers every pixel
+    its rectangle overlaps (a rectangle past an edge only reaches the `taps − 1` pixels next
+    to it); the pixels the shift brings in have zero overlap. A pixel's weight depends on the
+    pixel alone, so the map is bitwise the same as with unclamped windows.
+    """
     out = []
+    top = resolution - taps if resolution >= taps else None
     for c in ((lambda a, b, c, d: (a, c, b, d))(*cell_corners(pz)), cell_corners(px)):
         center, width, raw = _rectangle(*c, taps)
         lo, hi = center - 0.5 * width, center + 0.5 * width
         free = (jnp.abs(raw) > MIN_WIDTH) & (jnp.abs(raw) < taps - 1.0)
-        out.append((jnp.floor(lo + 0.5).astype(jnp.int32), lo, hi, width, jnp.where(free, jnp.sign(raw), 0.0)))
+        first = jnp.floor(lo + 0.5)
+        if top is not None:  # clamp before the cast (no int32 overflow), and after (NaN)
+            first = jnp.clip(jnp.clip(first, 0, top).astype(jnp.int32), 0, top)
+        else:
+            first = first.astype(jnp.int32)
+        out.append((first, lo, hi, width, jnp.where(free, jnp.sign(raw), 0.0)))
     return tuple(out)
 
 
@@ -212,7 +225,7 @@ def _unrolled(az, ax, flux, resolution: int, taps: int):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
 def _box_splat(px, pz, flux, valid, resolution: int, taps: int):
     if taps <= UNROLL_TAPS:
-        az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+        az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, resolution), f), valid, px, pz, flux)
         return _unrolled(az, ax, flux, resolution, taps)
     weights = materialized(lambda x, z: box_weights(x, z, taps, resolution), valid, px, pz)
     return deposit(*weights, flux, resolution)
@@ -241,7 +254,7 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
         slopes = (cz, rz, cx, rx)
         return image, _deposit_tangent(i0, az, j0, ax, flux, dflux, slopes, dcz, drz, dcx, drx, r)
     # (The flux passes through the conditional too: materialised, not recomputed per tap.)
-    az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps), f), valid, px, pz, flux)
+    az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, r), f), valid, px, pz, flux)
     image = _unrolled(az, ax, flux, r, taps)
     rows, cols = [], []
     for k in range(taps):

@@ -34,6 +34,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from . import grid
 from ._checks import (
@@ -408,48 +409,59 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
 # Time loop
 
 
-# Steps per fused block. Measured on 2-core CPU (jaxcaustics bench water, float32): K = 3 is the
-# best at 256² and 1024²; K ≥ 4 is slower (XLA fuses the block into loops that recompute the
-# stencil cone; optimisation barriers between steps are dropped by XLA CPU) and, in float32,
-# K ≥ 6 drifts from the single-step path by more than rounding.
-_FUSE = 3
+# Steps per scan iteration (`_advance`'s chunks). Measured on 2-core CPU (float32, side by side,
+# `jaxcaustics bench water`): XLA CPU fuses each update into one loop over the whole grid as long
+# as every update's output is a loop output (two per iteration here: `(h_prev, h)`); with more
+# updates per block it fuses them into loops that recompute the stencil cone (K = 3 did 5
+# stencil evaluations per 3 steps), and optimisation barriers are dropped. Whole-grid updates
+# with zero-padded neighbours (no ghost cells, no concatenates) ran 2.5–2.8× the temporally
+# blocked K = 3 kernel at 256² and 1024²; a halo'd K-step block, shifts of the flattened grid,
+# and in-place edge rows were all slower (a pad or concatenate at a fusion's root, or shifts along
+# the minor axis with selects, cost more than the arithmetic).
+_FUSE = 2
 
 
-def _ghost_pad(x, width: int, boundary):
-    """Extend `x` by `width` ghost cells per side that evolve consistently under the stencil.
+def _leapfrog_clamped(hp, h, k, lam):
+    """One update in two-level form on the whole `(N, N)` grid with reflecting (clamped) edges.
 
-    Reflecting (clamped) edges are a half-sample mirror (`mode="symmetric"`), periodic a wrap.
+    Returns `(h, h_new)`. The neighbours are zero-padded shifts and a missing neighbour (the
+    cell itself, for clamped edges) is folded into the centre weight `4 − #missing`, so XLA
+    emits one vectorised loop without ghost cells, selects or concatenates. In the interior the
+    operations and their order are those of the periodic update and of `step`'s `h + v` form
+    up to `v` being rounded once more, as `h − hp`; at the edges
+    `(h + dn + …) − 4h` becomes `dn + … − 3h` (a rounding difference).
     """
-    if width == 0:
-        return x
-    return jnp.pad(x, width, mode="wrap" if boundary == "periodic" else "symmetric")
+    n0, n1 = h.shape
+    z = jnp.zeros((), h.dtype)
+    up = lax.pad(h[:-1], z, ((1, 0, 0), (0, 0, 0)))
+    dn = lax.pad(h[1:], z, ((0, 1, 0), (0, 0, 0)))
+    lf = lax.pad(h[:, :-1], z, ((0, 0, 0), (1, 0, 0)))
+    rt = lax.pad(h[:, 1:], z, ((0, 0, 0), (0, 1, 0)))
+    i = lax.broadcasted_iota(jnp.int32, (n0, 1), 0)
+    j = lax.broadcasted_iota(jnp.int32, (1, n1), 1)
+    edge = lambda b: b.astype(h.dtype)  # noqa: E731
+    w = 4 - edge(i == 0) - edge(i == n0 - 1) - edge(j == 0) - edge(j == n1 - 1)
+    v = lam * ((h - hp) + k * (up + dn + lf + rt - w * h))
+    return h, h + v
 
 
-def _leapfrog_valid(hp, h, k, lam):
-    """One update in two-level form on the interior only.
-
-    `h` is `(M, M)`, `hp` (the height before the last update) is `(M − 2 + 2j, …)` for any
-    `j ≥ 0` (only its centre is read). Returns `(h_centre, h_new)`, both `(M − 2, M − 2)`.
-    With `v = h − hp` this is `v ← λ(v + k·L h); h ← h + v` in the same operation order as
-    `_step`, so it agrees with it to rounding (only `v` is rounded once more, as `h − hp`).
-    """
-    c = h[1:-1, 1:-1]
-    o = (hp.shape[0] - c.shape[0]) // 2
-    if o:
-        hp = hp[o:-o, o:-o]
-    v = lam * ((c - hp) + k * (h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * c))
-    return c, c + v
+def _leapfrog_periodic(hp, h, k, lam):
+    """One update in two-level form on the whole periodic `(N, N)` grid: `(h, h_new)`."""
+    lap = jnp.roll(h, 1, 0) + jnp.roll(h, -1, 0) + jnp.roll(h, 1, 1) + jnp.roll(h, -1, 1) - 4 * h
+    v = lam * ((h - hp) + k * lap)
+    return h, h + v
 
 
 def _leapfrog_steps(hp, h, k, lam, boundary, count: int):
-    """`count` updates with one ghost padding (temporal blocking): no per-step pad or copy.
+    """`count` whole-grid updates in two-level form: carries `(h_prev, h)`, one stencil and
+    one output array per update (the `(h, v)` form writes two).
 
-    Carries `(h_prev, h)`: one stencil and one output array per update (the `(h, v)` form
-    writes two). `h_prev` needs one ghost cell less than `h`.
+    Every update's output must leave the enclosing loop body (as `_advance`'s chunks do) for
+    XLA to keep one fused loop per update; see `_FUSE`.
     """
-    hp, h = _ghost_pad(hp, count - 1, boundary), _ghost_pad(h, count, boundary)
+    one = _leapfrog_periodic if boundary == "periodic" else _leapfrog_clamped
     for _ in range(count):
-        hp, h = _leapfrog_valid(hp, h, k, lam)
+        hp, h = one(hp, h, k, lam)
     return hp, h
 
 

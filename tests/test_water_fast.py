@@ -1,4 +1,4 @@
-"""The fused (temporally blocked, two-level) water kernel agrees with single `step`s, and
+"""The fused (two-level, whole-grid chunks) water kernel agrees with single `step`s, and
 differentiates."""
 
 import jax.numpy as jnp
@@ -10,8 +10,8 @@ from helpers import BOUNDARIES, check_grads64
 from jaxcaustics import water
 from jaxcaustics.water import Drops
 
-# Chunks start at multiples of water._FUSE (3): drops at a chunk start (0, 3, 6), strictly
-# inside a chunk (4, 11), on the last update (19) and never (40).
+# Chunks start at multiples of water._FUSE (2): drops at a chunk start (0, 4, 6), strictly
+# inside a chunk (3, 11), on the last update (19, inside the last chunk) and never (40).
 STEPS = (0, 2, 7, 20)
 DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
 

@@ -29,17 +29,35 @@ MEMORY_N, MEMORY_STEPS, MEMORY_TARGET = 256, (10_000, 100_000), 2 * 1024**3
 QUICK_MEMORY_STEPS = (1_000, 10_000)
 BYTES_PER_CELL_UPDATE = 16  # float32: read h, v and write h, v once (the bandwidth floor)
 FLOPS_PER_CELL_UPDATE = 10  # the two-level update as written: 4 adds, 3 muls, 3 add/subs
-PEAK_GHZ, PEAK_FLOPS_PER_CYCLE = 2.6, 64  # per core: 2 AVX-512 FMA units × 16 float32 × 2
+PEAK_GHZ = 2.6
+FLOPS_PER_CYCLE = {"avx512f": 64, "avx2": 32, None: 8}
+"""float32 FLOP per cycle and core: 2 FMA units × lanes (16 with AVX-512, 8 with AVX2) × 2;
+SSE only: 8."""
 GRADIENTS = ("adjoint", "autodiff")
 """`adjoint`: `jax.grad` through `simulate` (the adjoint scheme); `autodiff`: plain
 block-checkpointed autodiff of the same time loop (what `simulate` did before, and still does
 for the cotangents of `k`, `λ`)."""
 
 
+def _vector_isa() -> str | None:
+    """The widest float32 FMA vector extension this CPU reports (`/proc/cpuinfo`, Linux)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        flags = []
+    if "avx512f" in flags:
+        return "avx512f"
+    if "avx2" in flags and "fma" in flags:
+        return "avx2"
+    return None if flags else "avx2"  # flags unknown (not Linux): assume a common AVX2 machine
+
+
 def arithmetic_peak() -> float:
     """The machine's float32 arithmetic peak, FLOP/s: cores × clock × FMA width (an upper bound:
-    the update's adds and muls are not all FMAs)."""
-    return (os.cpu_count() or 1) * PEAK_GHZ * 1e9 * PEAK_FLOPS_PER_CYCLE
+    the update's adds and muls are not all FMAs). On the 2-core AVX2 machine of the README:
+    2 × 2.6 GHz × 32 = 166 GFLOP/s (the bench once assumed AVX-512, twice that)."""
+    return (os.cpu_count() or 1) * PEAK_GHZ * 1e9 * FLOPS_PER_CYCLE[_vector_isa()]
 
 
 def _loss_fn(method, state, params, steps):
@@ -314,7 +332,7 @@ def main(args) -> int:
               f"{100 * r['fraction_of_arithmetic_peak']:>6.1f}", flush=True)
     result = {"quick": quick, "dtype": "float32", "boundary": "reflect", "repeats": repeats,
               "load_average_1min": os.getloadavg()[0],
-              "arithmetic_peak_flops": arithmetic_peak(),
+              "arithmetic_peak_flops": arithmetic_peak(), "vector_isa": _vector_isa(),
               "flops_per_cell_update": FLOPS_PER_CELL_UPDATE,
               "rows": rows, "target_ratio": 2.0}
     e2e = bench_end_to_end(repeats if quick else 15)
