@@ -53,7 +53,10 @@ CASES = [  # (m, r, spread, margin, scale)
 ]
 
 
-@pytest.mark.parametrize("m,r,spread,margin,scale", CASES)
+@pytest.mark.parametrize("m,r,spread,margin,scale", CASES + [
+    (3, 4, 0.2, 1.5, 1.0),  # taps = R: every window clamped to start at pixel 0
+    (2, 3, 0.2, 1.5, 1.0),  # taps > R: the padded map (windows cannot be clamped onto it)
+])
 def test_matches_reference(m, r, spread, margin, scale):
     px, pz, flux = random_footprints(m, r, seed=m * r, spread=spread, margin=margin, scale=scale)
     taps = taps_for(m, r)

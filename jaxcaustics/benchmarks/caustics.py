@@ -175,6 +175,44 @@ def _plot(rows, path: Path):
     write_figure(path, pareto_figure(rows), dpi=110)
 
 
+RENOU_N, RENOU_R, RENOU_TARGET_S = 512, 1536, 1 / 60
+
+
+def renou_frame(repeats: int = 21) -> dict:
+    """Renou's size: one frame of 512² water (one `simulate` step) → 1536² floor map (`box`),
+    float32, one jit; median seconds per frame (compile apart) and per floor map alone.
+
+    The water carries three droplets' rings (60 steps), so footprints are not flat.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+
+    n, r = RENOU_N, RENOU_R
+    drops = jc.Drops(jnp.asarray([[-0.3, 0.2], [0.4, -0.1], [0.0, 0.5]], jnp.float32), 0.08, 0.02,
+                     jnp.zeros((3,), jnp.int32))
+    params = jc.WaterParams()
+    state = jc.simulate(jc.rest_state(n), params, 60, drops=drops)
+
+    def frame(state):
+        return jc.floor_caustics(jc.simulate(state, params, 1).height, resolution=r)
+
+    fns = {"frame": jax.jit(frame), "map": jax.jit(lambda h: jc.floor_caustics(h, resolution=r))}
+    args = {"frame": state, "map": state.height}
+    compile_s = {k: _compile(f, args[k]) for k, f in fns.items()}
+    times = {k: [] for k in fns}
+    for _ in range(repeats):  # interleaved, so that both see the same machine
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f(args[k]).block_until_ready()
+            times[k].append(time.perf_counter() - t0)
+    frame_s = statistics.median(times["frame"])
+    return dict(n=n, r=r, repeats=repeats, frame_s=frame_s, map_s=statistics.median(times["map"]),
+                frames_per_s=1.0 / frame_s, target_s=RENOU_TARGET_S,
+                compile_frame_s=compile_s["frame"])
+
+
 def main(args) -> int:
     """Run the benchmark, print the table, write `<out>/caustics.json` and `caustics.png`."""
     import jax
@@ -282,8 +320,17 @@ def main(args) -> int:
         if r["default"] and r["method"] == caustics.METHODS[0]:
             print(f"  N={r['n']:4d} R={r['r']:5d}: time ×{r['front_time_ratio']:.2f}, error ×{r['front_error_ratio']:.2f}"
                   f"{'  (on the front)' if r['pareto'] else ''}")
+    renou = None
+    if not quick:
+        import os
+
+        renou = renou_frame()
+        print(f"\nRenou's size ({renou['n']}² water + 1 step → {renou['r']}² map, box): "
+              f"{1e3 * renou['frame_s']:.1f} ms per frame ({renou['frames_per_s']:.0f} frames/s; "
+              f"map alone {1e3 * renou['map_s']:.1f} ms; target {1e3 * RENOU_TARGET_S:.1f} ms), "
+              f"load average {os.getloadavg()[0]:.1f}", flush=True)
     result = dict(
-        quick=quick, sizes_n=list(ns), sizes_r=list(rs),
+        quick=quick, sizes_n=list(ns), sizes_r=list(rs), renou=renou,
         reference=dict(resolution=r_ref, photons_per_pixel=photons, seeds=list(SEEDS),
                        noise_caustic_error_by_r={str(k): v for k, v in ref_noise.items()},
                        surfaces=sorted(suite)),
