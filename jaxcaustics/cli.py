@@ -117,7 +117,10 @@ def add_simulate(sub) -> None:
     s = sub.add_parser("simulate", help="simulate the default pool with droplets")
     s.add_argument("--size", type=integer(2, MAX_SIZE), default=256, help="water grid N (N×N), default 256")
     s.add_argument("--steps", type=integer(0), default=200, help="number of updates, default 200")
-    s.add_argument("--drops", type=integer(0), default=3, help="number of droplets, default 3")
+    s.add_argument("--drops", type=integer(0), default=3,
+                   help="number of droplets, default 3 (fixed places, falling at steps 0, 20, 45; "
+                        "compressed into the first half of runs shorter than 90 steps; --seed: "
+                        "random places and steps in the first quarter)")
     s.add_argument("--seed", type=integer(0), default=None, help="random drop placement (default: fixed)")
     s.add_argument("--coupling", type=real(0.0, lo_open=True), default=0.5, help="k, default 0.5 (the paper)")
     s.add_argument("--attenuation", type=real(0.0, 1.0), default=0.995, help="λ in [0, 1], default 0.995")
