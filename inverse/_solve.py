@@ -38,18 +38,36 @@ def is_minimiser(solver) -> bool:
     return isinstance(solver, optx.AbstractMinimiser)
 
 
+def _accepted_loss(state):
+    """`sum(residual²)` at the last accepted point, read from a Gauss–Newton-family state
+    (`optimistix.GaussNewton`, `LevenbergMarquardt`, `Dogleg`: `state.f_info.residual`, the
+    residual the step evaluated and accepted, or the earlier one it kept); `None` for other
+    solvers (then the loss is evaluated again)."""
+    info = getattr(state, "f_info", None)
+    res = getattr(info, "residual", None)
+    if res is None or not hasattr(res, "dtype"):
+        return None
+    return jnp.sum(res * res)
+
+
 def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol: float = 1e-3,
-          floor=0.0):
+          floor=0.0, f_struct=None):
     """Minimise `sum(residual(y, args)²)` from `y0`.
 
     With `stall = s > 0` the solve also ends, as converged, once the loss has fallen by less
     than `stall_rtol` (relative) over the last `s` steps (the floor of a noisy or quantised
     target, where float32 steps never meet the solver's own tolerances), and once the loss
-    is at most `floor` (an absolute tolerance on the loss; a traced scalar).
+    is at most `floor` (an absolute tolerance on the loss; a traced scalar). `f_struct`, the
+    residual's `jax.ShapeDtypeStruct`, saves a trace of `residual` when given.
+
+    The residual is traced twice (the solver's `init` and `step`): the losses of the history
+    come from the solver's state where it keeps the accepted residual (least-squares solvers;
+    their first step accepts `y0` itself, so it also gives the loss before the first step).
 
     **Returns:** `(y, status, steps, history)`: the solution; `status` an int32 (0 successful,
     1 max steps reached, 2 non-finite, 3 other failure); the number of steps; the loss
-    `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded.
+    `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded
+    (all NaN when no step ran).
     """
     if is_minimiser(solver):
 
@@ -66,11 +84,15 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
         return jnp.sum(r * r)
 
     options, tags = {}, frozenset()
-    f_struct = jax.eval_shape(lambda: fn(y0, args)[0])
+    if f_struct is None or is_minimiser(solver):
+        f_struct = jax.eval_shape(lambda: fn(y0, args)[0])
     state = solver.init(fn, y0, args, options, f_struct, None, tags)
     dyn0, static = eqx.partition(state, eqx.is_array)
     term0, result0 = solver.terminate(fn, y0, args, options, state, tags)
-    history = jnp.full((max_steps + 1,), jnp.nan, y0.dtype).at[0].set(value(y0))
+    from_state = _accepted_loss(state) is not None
+    history = jnp.full((max_steps + 1,), jnp.nan, y0.dtype)
+    if not from_state:
+        history = history.at[0].set(value(y0))
     ok = optx.RESULTS.successful
 
     def cond(carry):
@@ -85,7 +107,11 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
         finite = jnp.all(jnp.isfinite(new_y))
         result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
         dyn, _ = eqx.partition(st, eqx.is_array)
-        hist = hist.at[k + 1].set(value(new_y))
+        if from_state:  # the first step accepts y0: its loss is also the one before it
+            loss = _accepted_loss(st)
+            hist = jnp.where(k == 0, hist.at[0].set(loss), hist).at[k + 1].set(loss)
+        else:
+            hist = hist.at[k + 1].set(value(new_y))
         term = term | ((hist[k + 1] <= floor) & (result == ok))
         if stall:
             old = hist[jnp.maximum(k + 1 - stall, 0)]

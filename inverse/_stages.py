@@ -11,6 +11,7 @@ array arguments, and the starts of a stage run one after the other through it.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 import jaxcaustics as jc
@@ -65,10 +66,11 @@ def fit_stage(z0, mask, target, blur_m, water, optics, bounds, level, floor, sol
         return image_residual(img, target, brightness_independent=config.brightness_independent)
 
     args = (target, blur_m, water, optics, bounds, level, mask)
+    f_struct = jax.ShapeDtypeStruct((config.resolution**2,), z0.dtype)
     z, status, k, hist = solve(solver, residual, z0, args, config.max_steps, config.stall,
-                                 config.stall_rtol, floor)
-    r = residual(z, args)
+                               config.stall_rtol, floor, f_struct)
     img = stage_image(z, mask, blur_m, water, optics, bounds, level, config)
+    r = image_residual(img, target, brightness_independent=config.brightness_independent)
     return z, status, k, hist, jnp.sum(r * r), img
 
 
