@@ -166,36 +166,131 @@ START_RADIUS = 0.1
 """Drop radius (world units) of ring-detection starts (the rings do not tell it)."""
 
 START_STRENGTH = 0.02
-"""|strength| (world units) of ring-detection starts; the first start is all bumps, the
-second all dents, further ones mix signs at random."""
+"""|strength| (world units) of ring-detection starts; the first start gives each drop the
+sign (and fall time) that scores best (`ring_candidates`), the second flips every sign, further
+ones flip signs at random."""
 
 
-def _ring_starts(target, n_drops, count, n, steps, water, bounds, fit_time, rng, found=None):
-    """`(count, M, 4|5)` starts from the rings (`inverse.rings`); drops the rings miss start
-    at random places."""
-    from .rings import ring_speed
+CANDIDATE_POOL = 4
+"""Ring-detection starts score up to `M + CANDIDATE_POOL` (and at least `2M`) distinct ring
+centres by `inverse.init.fall_time_scores` and keep the `M` best: interference blobs and
+inner rings score low against a real drop's whole ring system."""
 
+
+def ring_candidates(target, steps, n, water, optics, stage, limit, fit_time=True):
+    """Drop candidates from the rings, best first: `(K, 5)` rows `(x, z, fall_time, sign,
+    score)` and `(K,)` the best fall time of the other sign.
+
+    Centres come from the circle Hough transform (`inverse.rings.ring_drops`, at most
+    `limit`); fall time and sign from `inverse.init.fall_time_scores` on the water and map of
+    `stage` `(R, σ, f)` (the coarse stage of the fit: `n/f` water, `steps/f` updates); with
+    `fit_time=False` only the sign is scored, at the run's full age."""
     coupling = float(np.asarray(water.coupling))
-    if found is None:
-        found = ring_drops(target, n_drops, steps, n, coupling=coupling, radius=START_RADIUS)
+    found = ring_drops(target, None, steps, n, coupling=coupling, radius=START_RADIUS)[:limit]
+    k = found.shape[0]
+    if k == 0:
+        return np.zeros((0, 5)), np.zeros(0)
+    rk, _, fk = stage
+    steps_c = max(1, round(steps / fk)) if steps else 0
+    t = resample(target, rk)
+    (fall, sign, score), all_scores = _init.fall_time_scores(
+        t, found[:, :2], steps_c, n // fk, water=stage_water(water, fk), optics=optics,
+        radius=START_RADIUS, strength=START_STRENGTH)
+    if all_scores.shape[1] == 0:  # no updates: nothing to score
+        rows = np.column_stack([found, np.ones(k), np.zeros(k)])
+        return rows, found[:, 2].copy()
+    stride = steps_c // all_scores.shape[1]
+    if not fit_time:  # pinned at update 0: only the full age counts
+        last = all_scores[:, -1, :]
+        sign = np.where(last[:, 0] >= last[:, 1], 1.0, -1.0)
+        score = last.max(axis=1)
+        fall = np.zeros(k)
+        other = np.zeros(k)
+    else:
+        other_idx = np.where(sign > 0, 1, 0)
+        age = (np.argmax(all_scores[np.arange(k), :, other_idx], axis=1) + 1) * stride
+        other = np.clip((steps_c - age) * fk, 0, max(steps - 1, 0)).astype(np.float64)
+        fall = np.clip(fall * fk, 0, max(steps - 1, 0))
+    rows = np.column_stack([found[:, :2], fall, sign, score])
+    order = np.argsort(-score, kind="stable")
+    return rows[order], other[order]
+
+
+def filter_candidates(target, steps, n, water, optics, stage, limit, fit_time=True):
+    """Drop candidates from the space-time matched filter (`inverse.init.space_time_drops`
+    on the water of `stage` `(R, σ, f)`, the fit's coarse stage), in the order picked:
+    `(K, 6)` rows `(x, z, radius, strength, fall_time, score)`, `K ≤ limit`."""
+    _, _, fk = stage
+    steps_c = max(1, round(steps / fk)) if steps else 0
+    rows = _init.space_time_drops(target, limit, steps_c, n // fk, water=stage_water(water, fk),
+                                  optics=optics, strength=START_STRENGTH,
+                                  last_age_only=not fit_time)
+    if not fit_time:
+        rows[:, 4] = 0.0
+    rows[:, 4] = np.clip(rows[:, 4] * steps / max(steps_c, 1), 0, max(steps - 1, 0))
+    return rows
+
+
+def _filter_starts(target, n_drops, count, n, steps, water, optics, stage, bounds, fit_time,
+                   rng, rows=None):
+    """`(count, M, 4|5)` starts from the space-time matched filter (`filter_candidates`):
+    the first as picked, further ones with fall times shifted by a few updates and signs of
+    the weakest picks flipped at random; drops it does not find start at random places."""
     m = n_drops
+    if rows is None:
+        rows = filter_candidates(target, steps, n, water, optics, stage, m, fit_time)
     base = np.zeros((m, 5))
     base[:, 2], base[:, 3] = START_RADIUS, START_STRENGTH
-    k = min(m, found.shape[0])
-    base[:k, [0, 1, 4]] = found[:k]
+    k = min(m, rows.shape[0])
+    base[:k] = rows[:k, :5]
+    lo, hi = (float(v) for v in np.asarray(bounds.strength))
+    mag = np.clip(np.abs(base[:, 3]), 0.3 * START_STRENGTH, 3 * START_STRENGTH)
+    base[:, 3] = np.where(base[:, 3] < 0, -mag, mag)
     if k < m:
         base[k:, :2] = rng.uniform(-0.6, 0.6, (m - k, 2))
         base[k:, 4] = 0.25 * steps
-    shift = START_RADIUS / ring_speed(coupling, n, START_RADIUS)  # a dent's ring runs ahead
+    out = np.repeat(base[None], count, axis=0)
+    spread = max(1.0, steps / (2.0 * _init.AGE_FRAMES))
+    for s in range(1, count):
+        out[s, :, 4] += rng.normal(0, 2 * spread, m)
+        out[s, :, :2] += rng.normal(0, 0.01, (m, 2))
+        flip = rng.uniform(size=m) < 0.25
+        out[s, flip, 3] *= -1
+    c = 0.9 * float(bounds.center)
+    out[..., :2] = np.clip(out[..., :2], -c, c)
+    out[..., 2] = np.clip(out[..., 2], 1.05 * float(bounds.radius[0]), 0.95 * float(bounds.radius[1]))
+    out[..., 3] = np.clip(out[..., 3], 0.95 * lo, 0.95 * hi)
+    out[..., 4] = np.clip(out[..., 4], 0.0, max(steps - 1, 0))
+    return out if fit_time else out[..., :4]
+
+
+def _ring_starts(target, n_drops, count, n, steps, water, optics, stage, bounds, fit_time, rng,
+                 candidates=None):
+    """`(count, M, 4|5)` starts from the rings (`ring_candidates`): the first with each
+    drop's best sign and fall time, the second with every sign flipped (and that sign's best
+    fall time), further ones mixing the two at random; drops the rings miss start at random
+    places."""
+    m = n_drops
+    if candidates is None:
+        candidates = ring_candidates(target, steps, n, water, optics, stage,
+                                     max(2 * m, m + CANDIDATE_POOL), fit_time)
+    rows, other = candidates
+    base = np.zeros((m, 5))
+    base[:, 2], base[:, 3] = START_RADIUS, START_STRENGTH
+    k = min(m, rows.shape[0])
+    base[:k, [0, 1, 4]] = rows[:k, :3]
+    base[:k, 3] = rows[:k, 3] * START_STRENGTH
+    alt = base[:, 4].copy()
+    alt[:k] = other[:k]
+    if k < m:
+        base[k:, :2] = rng.uniform(-0.6, 0.6, (m - k, 2))
+        base[k:, 4] = 0.25 * steps
     out = np.repeat(base[None], count, axis=0)
     for s in range(1, count):
-        if s == 1:
-            out[s, :, 3] = -START_STRENGTH
-            out[s, :, 4] += shift
-        else:
-            sign = rng.choice([-1.0, 1.0], m)
-            out[s, :, 3] = sign * START_STRENGTH
-            out[s, :, 4] += np.where(sign < 0, shift, 0.0) + rng.normal(0, 0.1 * shift, m)
+        flip = np.ones(m, bool) if s == 1 else rng.uniform(size=m) < 0.5
+        out[s, flip, 3] *= -1
+        out[s, flip, 4] = alt[flip]
+        if s > 1:
             out[s, :, :2] += rng.normal(0, 0.01, (m, 2))
     c = 0.9 * float(bounds.center)
     out[..., :2] = np.clip(out[..., :2], -c, c)
@@ -204,13 +299,17 @@ def _ring_starts(target, n_drops, count, n, steps, water, bounds, fit_time, rng,
 
 
 def _init_thetas(init, target, n_drops, count, n, steps, water, optics, bounds, fit_time, rng,
-                 dtype):
-    """Physical starts `(S, M, 4|5)` from `init` ("auto"/"rings", "matched", "random", Drops
+                 dtype, stage):
+    """Physical starts `(S, M, 4|5)` from `init` ("auto", "rings", "matched", "random", Drops
     or an array)."""
     k = 5 if fit_time else 4
     if isinstance(init, str):
-        if init in ("auto", "rings"):
-            return _ring_starts(target, n_drops, count, n, steps, water, bounds, fit_time, rng)
+        if init == "auto":
+            return _filter_starts(target, n_drops, count, n, steps, water, optics, stage, bounds,
+                                  fit_time, rng)
+        if init == "rings":
+            return _ring_starts(target, n_drops, count, n, steps, water, optics, stage, bounds,
+                                fit_time, rng)
         if init == "random":
             theta = _init.random_drops(n_drops, bounds, rng, steps=steps if fit_time else None)
             return _init.jitter(theta, count, bounds, rng)
@@ -298,7 +397,10 @@ def fit_drops(
     - `size`: water grid `N` (default the target resolution).
     - `water`: `jaxcaustics.WaterParams` (default `None`: `WaterParams()`); `optics`:
       `inverse.Optics` (default `Optics()`); both built at call time.
-    - `init`: `"auto"` / `"rings"` (ring detection), `"matched"` (the matched filter,
+    - `init`: `"auto"` (the space-time matched filter: centre, fall time, sign and radius of
+      each drop from one simulated drop's rings at every age, `inverse.init.space_time_drops`),
+      `"rings"` (circle Hough transform, then each candidate's fall time and sign scored),
+      `"matched"` (the matched filter,
       `inverse.init`, drops at update 0), `"random"`, a `jaxcaustics.Drops` or an `(M, 4|5)`
       array `(x, z, radius, strength[, fall_time])` (further starts perturb it).
     - `solver`: `"levenberg-marquardt"`, `"gauss-newton"`, `"bfgs"` or an optimistix solver
@@ -379,10 +481,19 @@ def fit_drops(
     count_losses = ()
     first = 0
     if auto:
-        found = ring_drops(target, None, steps, n, coupling=float(np.asarray(water.coupling)),
-                           radius=START_RADIUS)[:max_drops]
-        m_pad = max(1, found.shape[0])
-        base = _ring_starts(target, m_pad, 1, n, steps, water, bounds, fit_time, rng, found)[0]
+        if init == "rings":
+            found = ring_candidates(target, steps, n, water, optics, schedule[0],
+                                    max_drops + CANDIDATE_POOL, fit_time)
+            found = (found[0][:max_drops], found[1][:max_drops])
+            m_pad = max(1, found[0].shape[0])
+            base = _ring_starts(target, m_pad, 1, n, steps, water, optics, schedule[0], bounds,
+                                fit_time, rng, found)[0]
+        else:
+            found = filter_candidates(target, steps, n, water, optics, schedule[0], max_drops,
+                                      fit_time)
+            m_pad = max(1, found.shape[0])
+            base = _filter_starts(target, m_pad, 1, n, steps, water, optics, schedule[0],
+                                  bounds, fit_time, rng, found)[0]
         z_all = np.asarray(unconstrain(base, bounds, steps))
         losses, z_cur, active, misses, last_miss = [run.flat_loss(0)], z_all.copy(), [], 0, None
         for j in range(m_pad):
@@ -416,7 +527,7 @@ def fit_drops(
                        count_losses, (), schedule, ())
     if not auto:
         thetas = _init_thetas(init, target, n_drops, starts, n, steps, water, optics, bounds,
-                              fit_time, rng, dtype)
+                              fit_time, rng, dtype, schedule[0])
         zs = [np.asarray(unconstrain(t, bounds, steps)) for t in thetas]
 
     from tqdm.auto import tqdm

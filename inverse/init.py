@@ -5,10 +5,15 @@ translation-invariant: `target − 1 ≈ Σ_m s_m · T_r(x − c_m)` with `T_r` 
 unit-strength drop of radius `r` at the pool's centre. Greedy matching pursuit over a few
 template radii (FFT cross-correlation, numpy/scipy, no tracing) picks centre, sign and
 strength of one drop at a time and subtracts its template. The fits then refine these.
+
+`fall_time_scores` is the same idea along time for a drop whose centre is known (a ring
+candidate): one simulated drop at that centre, scored at every age and both signs against the
+target (the only traced code here).
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import numpy as np
 
 TEMPLATE_RADII = (0.06, 0.12, 0.2)
@@ -109,3 +114,211 @@ def random_drops(n_drops: int, bounds, rng: np.random.Generator, *, steps: int |
     if steps is not None:
         rows = np.concatenate([rows, rng.uniform(0, max(steps - 1, 0), (m, 1))], axis=1)
     return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Fall time and sign of a ring candidate: a matched filter over the drop's age.
+
+AGE_FRAMES = 64
+"""At most this many ages are scored per candidate (`fall_time_scores`)."""
+
+
+def _age_scores(centers, radius, strength, target, water, optics, n: int, steps: int,
+                stride: int, resolution: int):
+    """`(K, F, 2)` cosines between `target − 1` and the caustic modulation of one drop (bump,
+    dent) at each of `centers` `(K, 2)`, `F = steps // stride` ages `stride, 2·stride, …`."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+    from jaxcaustics.water import WaterState, drop_profile
+
+    from .model import caustics
+
+    dtype = target.dtype
+    d_t = target / jnp.mean(target) - 1
+    d_t = d_t - jnp.mean(d_t)
+
+    def cosine(img):
+        d = img / jnp.mean(img) - 1
+        d = d - jnp.mean(d)
+        return jnp.sum(d * d_t) / (jnp.sqrt(jnp.sum(d * d)) + 1e-12)
+
+    def one(c):
+        h0 = drop_profile(n, c, radius, strength, dtype)
+        _, frames = jc.simulate(WaterState(h0, jnp.zeros_like(h0)), water, steps,
+                                save_every=stride)
+        return jax.lax.map(lambda h: jnp.stack([cosine(caustics(h, optics, resolution)),
+                                                cosine(caustics(-h, optics, resolution))]),
+                           frames)
+
+    return jax.lax.map(one, centers)
+
+
+def fall_time_scores(target, centers, steps: int, n: int, *, water=None, optics=None,
+                     radius: float = 0.1, strength: float = 0.02):
+    """Score every age and sign of a drop at each ring candidate's centre.
+
+    A drop's caustic rings are a function of its age (updates since it fell) and its sign;
+    the rings of other drops are not concentric with it and average out. For each centre the
+    drop (`radius`, `±strength`, world units) is simulated on `water` from its fall to the end
+    of the run and its floor caustic (`optics`, at the target's resolution) is compared with
+    `target` by the cosine of their zero-mean modulations.
+
+    **Arguments:** `target` `(R, R)` (mean 1); `centers` `(K, 2)` world units; `steps`
+    updates in the run and `n` the water grid it runs on; `water` default `WaterParams()`,
+    `optics` default `Optics()`.
+
+    **Returns:** `(fall_time, sign, score)`, each `(K,)`: the best fall time (updates, in
+    `[0, steps − 1]`), its sign (`+1` bump, `−1` dent) and cosine; and `(K, F, 2)` all
+    cosines, `F` ages `stride, 2·stride, …` (`stride = ⌈steps / AGE_FRAMES⌉`) by sign.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+
+    from .config import Optics
+
+    water = jc.WaterParams() if water is None else water
+    optics = Optics() if optics is None else optics
+    centers = np.asarray(centers, np.float64).reshape(-1, 2)
+    k = centers.shape[0]
+    if k == 0 or steps < 1:
+        z = np.zeros(k)
+        return (z, np.ones(k), z), np.zeros((k, 0, 2))
+    stride = max(1, -(-steps // AGE_FRAMES))
+    frames = steps // stride
+    dtype = jnp.result_type(float)
+    t = jnp.asarray(target, dtype)
+    scores = np.asarray(_age_scores_jit(jnp.asarray(centers, dtype), jnp.asarray(radius, dtype),
+                           jnp.asarray(strength, dtype), t, water, optics, n, frames * stride,
+                           stride, int(t.shape[0])), np.float64)
+    flat = scores.reshape(k, -1)
+    best = np.argmax(flat, axis=1)
+    age = (best // 2 + 1) * stride
+    sign = np.where(best % 2 == 0, 1.0, -1.0)
+    fall = np.clip(steps - age, 0, max(steps - 1, 0)).astype(np.float64)
+    return (fall, sign, flat[np.arange(k), best]), scores
+
+
+
+_age_scores_jit = eqx.filter_jit(_age_scores)
+
+
+# --------------------------------------------------------------------------------------------
+# Centres, ages and signs together: a matched filter in space and time.
+
+TEMPLATE_AGE_RADII = (0.07, 0.1, 0.14)
+"""Drop radii (world units) of the space-time templates (`space_time_drops`)."""
+
+
+def _free_templates(n: int, steps: int, stride: int, water, optics, resolution: int, radius,
+                    strength):
+    """`(F, 2R, 2R)` caustic modulation of one bump at the centre of a pool twice as wide (no
+    walls within reach of the run's first `2n` cells... of its rings), after `stride, 2·stride,
+    …` updates: the world scaled by 1/2 (radius, strength, depth) on a `2n` grid, so cells and
+    map pixels keep the pool's size."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcaustics as jc
+    from jaxcaustics.water import WaterState, drop_profile
+
+    from .model import caustics
+
+    dtype = radius.dtype
+    half = eqx.tree_at(lambda o: o.depth, optics, optics.depth / 2)
+    h0 = drop_profile(2 * n, jnp.zeros(2, dtype), radius / 2, strength / 2, dtype)
+    _, frames = jc.simulate(WaterState(h0, jnp.zeros_like(h0)), water, steps, save_every=stride)
+    return jax.lax.map(lambda h: jnp.stack([caustics(h, half, 2 * resolution) - 1,
+                                            caustics(-h, half, 2 * resolution) - 1]), frames)
+
+
+_free_templates_jit = eqx.filter_jit(_free_templates)
+
+
+def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, optics=None,
+                     radii=TEMPLATE_AGE_RADII, strength: float = 0.02, center_limit: float = 0.85,
+                     separation: float = 0.12, frames: int = AGE_FRAMES,
+                     resolution: int = 64, last_age_only: bool = False):
+    """Greedy matching pursuit over centre, age, sign and radius: `(n_drops, 6)` rows
+    `(x, z, radius, strength, fall_time, score)`, in the order picked.
+
+    The templates are one drop's caustic modulation at every `stride`-th age in a wall-free
+    pool (`_free_templates`, rendered once per radius); each is correlated with the target's
+    modulation at every centre by FFT, scored by `corr² / energy` where `energy` counts only
+    the template's part inside the pool (old rings that mostly left it still score). The best
+    pick is subtracted (its fitted amplitude times its template) before the next.
+
+    **Arguments:** `target` `(R, R)` with mean 1, box-averaged to at most `resolution`
+    pixels (64: enough for starts, and fast); `steps` updates on an `(n, n)` grid (`R` need
+    not be `n`: run it on a coarse stage); `water`, `optics` defaults as elsewhere;
+    `last_age_only`: every drop fell at update 0 (pinned fall times).
+    """
+    import jax.numpy as jnp
+    from scipy import fft as sfft
+
+    import jaxcaustics as jc
+
+    from .config import Optics
+
+    water = jc.WaterParams() if water is None else water
+    optics = Optics() if optics is None else optics
+    from .targets import resample
+
+    t = np.asarray(target, np.float64)
+    if t.shape[0] > resolution:
+        t = resample(t, resolution)
+    r = t.shape[0]
+    if n_drops == 0 or steps < 1:
+        return np.zeros((0, 6))
+    stride = steps if last_age_only else max(1, -(-steps // frames))
+    f = steps // stride
+    dtype = jnp.result_type(float)
+    size = 3 * r  # (2R template) * (R target) correlation without wrap-around
+    shape = (size, size)
+    temps = []  # (radius, sign, age index, FFT of template, visible energy map)
+    ones = np.zeros(shape)
+    ones[:r, :r] = 1.0
+    f_ones = sfft.rfft2(ones)
+    for rad in radii:
+        tm = np.asarray(_free_templates_jit(n, f * stride, stride, water, optics, r,
+                                            jnp.asarray(rad, dtype), jnp.asarray(strength, dtype)),
+                        np.float32)  # (F, 2, 2R, 2R)
+        ft = sfft.rfft2(tm, s=shape)  # (F, 2, ...)
+        energy = sfft.irfft2(sfft.rfft2(tm**2, s=shape) * np.conj(f_ones), s=shape)
+        energy = energy[..., : r + 1, : r + 1]
+        temps.append((rad, ft, energy, tm))
+    pix = 2.0 / r
+    # offset u (pixels) of the template window ↔ drop centre x = 1 − u·px (see below)
+    u = np.arange(r + 1)
+    cx = 1.0 - u * pix
+    allowed = np.abs(cx) <= center_limit
+    mask = allowed[:, None] & allowed[None, :]
+    xx = cx[None, :].repeat(r + 1, 0)
+    zz = cx[:, None].repeat(r + 1, 1)
+    resid = (t / t.mean() - 1.0).astype(np.float32)
+    rows = []
+    for _ in range(n_drops):
+        fd = sfft.rfft2(resid, s=shape)
+        best = None
+        for rad, ft, energy, tm in temps:
+            # corr[u, v] = Σ_p T[u + p] · D[p]  (valid part: u ∈ [0, R])
+            corr = sfft.irfft2(ft * np.conj(fd), s=shape)[..., : r + 1, : r + 1]
+            score = np.where(mask & (corr > 0), corr**2 / np.maximum(energy, 1e-12), -np.inf)
+            k = int(np.argmax(score))
+            a, sg, i, j = np.unravel_index(k, score.shape)
+            if best is None or score[a, sg, i, j] > best[0]:
+                best = (score[a, sg, i, j], rad, a, sg, i, j,
+                        corr[a, sg, i, j] / max(energy[a, sg, i, j], 1e-12), tm)
+        if best is None or not np.isfinite(best[0]):
+            break
+        sc, rad, a, sg, i, j, amp, tm = best
+        x, z = cx[j], cx[i]
+        s = (1.0 if sg == 0 else -1.0) * strength * max(amp, 0.0)
+        age = (a + 1) * stride
+        rows.append((x, z, rad, s, float(np.clip(steps - age, 0, steps - 1)), sc))
+        resid = resid - amp * tm[a, sg, i:i + r, j:j + r]
+        mask = mask & ((xx - x) ** 2 + (zz - z) ** 2 > separation**2)
+    return np.asarray(rows, np.float64).reshape(-1, 6)
