@@ -214,11 +214,11 @@ TEMPLATE_AGE_RADII = (0.07, 0.1, 0.14)
 
 
 def _free_templates(n: int, steps: int, stride: int, water, optics, resolution: int, radius,
-                    strength):
-    """`(F, 2R, 2R)` caustic modulation of one bump at the centre of a pool twice as wide (no
-    walls within reach of the run's first `2n` cells... of its rings), after `stride, 2·stride,
-    …` updates: the world scaled by 1/2 (radius, strength, depth) on a `2n` grid, so cells and
-    map pixels keep the pool's size."""
+                    strength, width: float = 2):
+    """`(F, 2, W·R, W·R)` caustic modulation of one drop (bump, dent) at the centre of a
+    wall-free pool `width` (`W`) times as wide, after `stride, 2·stride, …` updates: the world
+    scaled by `1/W` (radius, strength, depth) on a `W·n` grid, so that cells and map pixels
+    keep the pool's size (`W·n` and `W·R` must be integers)."""
     import jax
     import jax.numpy as jnp
 
@@ -228,14 +228,32 @@ def _free_templates(n: int, steps: int, stride: int, water, optics, resolution: 
     from .model import caustics
 
     dtype = radius.dtype
-    half = eqx.tree_at(lambda o: o.depth, optics, optics.depth / 2)
-    h0 = drop_profile(2 * n, jnp.zeros(2, dtype), radius / 2, strength / 2, dtype)
+    scaled = eqx.tree_at(lambda o: o.depth, optics, optics.depth / width)
+    h0 = drop_profile(round(width * n), jnp.zeros(2, dtype), radius / width, strength / width,
+                      dtype)
     _, frames = jc.simulate(WaterState(h0, jnp.zeros_like(h0)), water, steps, save_every=stride)
-    return jax.lax.map(lambda h: jnp.stack([caustics(h, half, 2 * resolution) - 1,
-                                            caustics(-h, half, 2 * resolution) - 1]), frames)
+    m = round(width * resolution)
+    return jax.lax.map(lambda h: jnp.stack([caustics(h, scaled, m) - 1,
+                                            caustics(-h, scaled, m) - 1]), frames)
 
 
 _free_templates_jit = eqx.filter_jit(_free_templates)
+
+
+MIRROR_REACH = 0.5
+"""`space_time_drops` adds the walls' mirror images once the rings can travel this far (world
+units: the long-wave speed times the run, plus a drop radius)."""
+
+
+def _mirror_index(j: np.ndarray, r: int, width: int) -> list:
+    """Offsets (template-window index, see `space_time_drops`) of a pool centre's index `j`
+    and of its mirror images in the walls `x = ±1` (kept where the window reaches them)."""
+    top = (width - 1) * r
+    out = [j]
+    for k in ((width - 2) * r - j, width * r - j):  # images at 2 − x and −2 − x
+        if np.all((k >= 0) & (k <= top)):
+            out.append(k)
+    return out
 
 
 def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, optics=None,
@@ -246,10 +264,13 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
     `(x, z, radius, strength, fall_time, score)`, in the order picked.
 
     The templates are one drop's caustic modulation at every `stride`-th age in a wall-free
-    pool (`_free_templates`, rendered once per radius); each is correlated with the target's
-    modulation at every centre by FFT, scored by `corr² / energy` where `energy` counts only
-    the template's part inside the pool (old rings that mostly left it still score). The best
-    pick is subtracted (its fitted amplitude times its template) before the next.
+    pool (`_free_templates`, rendered once per radius); the reflecting walls are their mirror
+    images (`x → ±2 − x`, `z` alike: the heights of a drop in the pool are the sum of its
+    images' in free water, and for small modulations so is the caustic). Each template is
+    correlated with the target's modulation at every centre by FFT, images summed, and
+    scored by `corr² / energy`, `energy` counting only the part inside the pool (old rings
+    that mostly left it still score). The best pick is subtracted (its fitted amplitude times
+    its template) before the next.
 
     **Arguments:** `target` `(R, R)` with mean 1, box-averaged to at most `resolution`
     pixels (64: enough for starts, and fast); `steps` updates on an `(n, n)` grid (`R` need
@@ -262,11 +283,11 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
     import jaxcaustics as jc
 
     from .config import Optics
+    from .rings import ring_speed
+    from .targets import resample
 
     water = jc.WaterParams() if water is None else water
     optics = Optics() if optics is None else optics
-    from .targets import resample
-
     t = np.asarray(target, np.float64)
     if t.shape[0] > resolution:
         t = resample(t, resolution)
@@ -276,36 +297,60 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
     stride = steps if last_age_only else max(1, -(-steps // frames))
     f = steps // stride
     dtype = jnp.result_type(float)
-    size = 3 * r  # (2R template) * (R target) correlation without wrap-around
-    shape = (size, size)
-    temps = []  # (radius, sign, age index, FFT of template, visible energy map)
-    ones = np.zeros(shape)
-    ones[:r, :r] = 1.0
-    f_ones = sfft.rfft2(ones)
-    for rad in radii:
-        tm = np.asarray(_free_templates_jit(n, f * stride, stride, water, optics, r,
-                                            jnp.asarray(rad, dtype), jnp.asarray(strength, dtype)),
-                        np.float32)  # (F, 2, 2R, 2R)
-        ft = sfft.rfft2(tm, s=shape)  # (F, 2, ...)
-        energy = sfft.irfft2(sfft.rfft2(tm**2, s=shape) * np.conj(f_ones), s=shape)
-        energy = energy[..., : r + 1, : r + 1]
-        temps.append((rad, ft, energy, tm))
+    # template width W (pools): its window reaches centres in ±(W − 1); W = 4 holds the first
+    # mirror images of every pool centre, needed once the rings can reach a wall
+    reach = float(np.sqrt(float(np.asarray(water.coupling)))) * steps * 2.0 / n + max(radii)
+    width = 4 if reach > MIRROR_REACH else 2
+    top = (width - 1) * r  # window offsets u ∈ [0, top] of a W-pool-wide template
     pix = 2.0 / r
-    # offset u (pixels) of the template window ↔ drop centre x = 1 − u·px (see below)
-    u = np.arange(r + 1)
-    cx = 1.0 - u * pix
+    u = np.arange(top + 1)
+    cu = (width - 1) - u * pix  # the drop centre of window offset u (world units)
+    pool = np.flatnonzero(np.abs(cu) <= 1.0)
+    cx = cu[pool]
     allowed = np.abs(cx) <= center_limit
     mask = allowed[:, None] & allowed[None, :]
-    xx = cx[None, :].repeat(r + 1, 0)
-    zz = cx[:, None].repeat(r + 1, 1)
+    xx, zz = np.meshgrid(cx, cx)
+    # the rings need only a pool of half-width reach + margin: simulate that (zero beyond)
+    half = int(np.ceil((reach + 0.3) * r / 2))  # pixels
+    sim = 2 * half / r  # its width in pools
+    if sim >= width or abs(sim * n - round(sim * n)) > 1e-9:
+        sim, half = float(width), width * r // 2
+    pad = width * r // 2 - half
+    # correlations of the (2·half)² template with the R² target at every overlapping shift,
+    # by FFT of size L ≥ 2·half + R − 1; window offset u reads shift u − pad (zero if none)
+    size = sfft.next_fast_len(2 * half + r)
+    shape = (size, size)
+    windows = _mirror_index(pool, r, width)  # window offsets of each centre and its images
+    images = []
+    for idx in windows:
+        w = idx - pad
+        images.append((np.mod(w, size), ((w >= -(r - 1)) & (w <= 2 * half - 1)).astype(np.float32)))
+
+    def gather(a):  # (..., L, L) circular correlation → (..., P, P) summed over the images
+        return sum(a[..., iz[:, None], ix[None, :]] * (vz[:, None] * vx[None, :])
+                   for iz, vz in images for ix, vx in images)
+
+    ones = np.zeros(shape, np.float32)
+    ones[:r, :r] = 1.0
+    f_ones = np.conj(sfft.rfft2(ones))
+    temps = []  # (radius, FFT of the templates, image-summed visible energy, padded templates)
+    for rad in radii:
+        tm = np.asarray(_free_templates_jit(n, f * stride, stride, water, optics, r,
+                                            jnp.asarray(rad, dtype), jnp.asarray(strength, dtype),
+                                            sim), np.float32)  # (F, 2, 2·half, 2·half)
+        ft = sfft.rfft2(tm, s=shape)
+        energy = gather(sfft.irfft2(sfft.rfft2(tm * tm, s=shape) * f_ones, s=shape))
+        if pad:
+            tm = np.pad(tm, ((0, 0), (0, 0), (pad, pad), (pad, pad)))  # (F, 2, W·R, W·R)
+        temps.append((rad, ft, energy, tm))
     resid = (t / t.mean() - 1.0).astype(np.float32)
     rows = []
     for _ in range(n_drops):
-        fd = sfft.rfft2(resid, s=shape)
+        fd = np.conj(sfft.rfft2(resid, s=shape))
         best = None
         for rad, ft, energy, tm in temps:
-            # corr[u, v] = Σ_p T[u + p] · D[p]  (valid part: u ∈ [0, R])
-            corr = sfft.irfft2(ft * np.conj(fd), s=shape)[..., : r + 1, : r + 1]
+            # corr[u, v] = Σ_p T_W[u + p] · D[p], T_W the template padded to W pools
+            corr = gather(sfft.irfft2(ft * fd, s=shape))
             score = np.where(mask & (corr > 0), corr**2 / np.maximum(energy, 1e-12), -np.inf)
             k = int(np.argmax(score))
             a, sg, i, j = np.unravel_index(k, score.shape)
@@ -316,9 +361,12 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
             break
         sc, rad, a, sg, i, j, amp, tm = best
         x, z = cx[j], cx[i]
-        s = (1.0 if sg == 0 else -1.0) * strength * max(amp, 0.0)
+        s = (1.0 if sg == 0 else -1.0) * strength * amp
         age = (a + 1) * stride
         rows.append((x, z, rad, s, float(np.clip(steps - age, 0, steps - 1)), sc))
-        resid = resid - amp * tm[a, sg, i:i + r, j:j + r]
+        for iz in windows:
+            for ix in windows:
+                wi, wj = iz[i], ix[j]
+                resid = resid - amp * tm[a, sg, wi:wi + r, wj:wj + r]
         mask = mask & ((xx - x) ** 2 + (zz - z) ** 2 > separation**2)
     return np.asarray(rows, np.float64).reshape(-1, 6)
