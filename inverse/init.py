@@ -142,7 +142,7 @@ def _age_scores(centers, radius, strength, target, water, optics, n: int, steps:
     def cosine(img):
         d = img / jnp.mean(img) - 1
         d = d - jnp.mean(d)
-        return jnp.sum(d * d_t) / (jnp.sqrt(jnp.sum(d * d)) + 1e-12)
+        return jnp.sum(d * d_t) / (jnp.sqrt(jnp.sum(d * d) * jnp.sum(d_t * d_t)) + 1e-12)
 
     def one(c):
         h0 = drop_profile(n, c, radius, strength, dtype)

@@ -20,7 +20,9 @@ from inverse.model import render_drops
 N, STEPS = 32, 15
 ONE = np.array([[0.2, -0.15, 0.12, 0.03]])
 TWO = np.array([[0.3, -0.3, 0.12, 0.03], [-0.35, 0.3, 0.1, -0.025]])
-FAST = dict(starts=1, schedule=((N, 0.0),), max_steps=40)
+FAST = dict(starts=1, schedule=((N, 0.0),), max_steps=60)
+# One compiled program per (solver, drop count): the fits below share them (and
+# test_inverse_drops.py's unreachable target shares the one-drop Levenberg–Marquardt one).
 
 
 def _perturbed(theta):
@@ -45,8 +47,7 @@ def test_recovers_one_drop(solver):
 
 def test_recovers_two_drops_from_matched_filter_start():
     target = inv.synthetic_target(TWO, N, STEPS)
-    fit = inv.fit_drops(target, 2, steps=STEPS, solver="gauss-newton", starts=2, max_steps=40,
-                        init="matched", fit_time=False)
+    fit = inv.fit_drops(target, 2, steps=STEPS, starts=2, max_steps=60, init="matched")
     center_err, strength_err = recovery(TWO, fit.theta)
     assert center_err < 0.02 and strength_err < 0.05, fit.theta
     assert fit.ssim > 0.99
@@ -183,21 +184,7 @@ def test_fit_heightfield_logo_improves():
     assert np.abs(fit.height).max() > 1e-3  # it moved off flat water
 
 
-def test_cli_fit_writes_json_and_png(tmp_path):
-    from jaxcaustics import cli
-
-    target = inv.synthetic_target(ONE, 16, 8)
-    png = tmp_path / "target.png"
-    jc.write_image(png, target / 2)
-    out, plot = tmp_path / "fit.json", tmp_path / "fit.png"
-    rc = cli.main(["fit", str(png), "--drops", "1", "--steps", "8", "--size", "16", "--starts", "1",
-                   "--solver", "gauss-newton", "--out", str(out), "--plot", str(plot), "--quiet"])
-    assert rc == 0
-    data = json.loads(out.read_text())
-    assert len(data["drops"]) == 1 and np.isfinite(data["loss"]) and data["history"]
-    assert set(data["drops"][0]) == {"center", "radius", "strength", "step"}
-    img = jc.read_image(plot)
-    assert img.ndim == 3 and img.shape[1] > 2 * img.shape[0] and img.shape[2] in (3, 4)  # three panels side by side
+# The fit command's JSON and plot: tests/test_inverse_drops.py::test_cli_round_trip_on_a_small_pool
 
 
 def test_cli_fit_bad_input_exits_2_before_work(tmp_path, capsys):

@@ -11,6 +11,7 @@ import pytest
 import inverse as inv
 import jaxcaustics as jc
 from inverse.bench import recovery
+from inverse.init import space_time_drops
 from inverse.rings import group_velocity, ring_drops, ring_radius
 
 N, STEPS = 96, 60
@@ -49,11 +50,42 @@ def test_group_velocity_is_the_long_wave_speed_and_slows_for_short_waves():
 
 def test_ring_detection_finds_centres_and_fall_times_of_a_three_drop_pool():
     target = _pool_target()
-    found = ring_drops(target / target.mean(), 3, STEPS, N, radius=0.12)
     true = _rows(POOL)
+    # the circle Hough transform alone
+    found = ring_drops(target / target.mean(), 3, STEPS, N, radius=0.12)
     got = _matched(true, np.column_stack([found[:, :2], np.zeros((3, 2)), found[:, 2]]))
     np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.04)
     np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 5.0)
+    # the space-time matched filter (fit_drops' default start) on the fit's coarse stage:
+    # centres, fall times and signs, one pick per drop
+    rows = space_time_drops(target, 3, STEPS, N)
+    assert rows.shape == (3, 6)
+    got = _matched(true, rows[:, :5])
+    np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.04)
+    np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 5.0)
+    assert np.all(got[:, 3] > 0)
+
+
+def test_default_drops_fall_inside_the_run():
+    from jaxcaustics.drops import default_drops
+
+    assert np.asarray(default_drops(3, None, 200).step).tolist() == [0, 20, 45]
+    assert np.asarray(default_drops(3, None, 90).step).tolist() == [0, 20, 45]
+    assert np.asarray(default_drops(3, None, 40).step).tolist() == [0, 8, 20]
+    for steps in (1, 2, 5, 17, 40, 89, 90, 120, 300):
+        for seed in (None, 3):
+            when = np.asarray(default_drops(5, seed, steps).step)
+            assert when.min() >= 0 and when.max() < steps, (steps, seed, when)
+            assert np.all(when <= steps // 2), (steps, seed, when)  # in the run's first half
+    # every fixed drop reaches the water: the run's heights depend on each of them
+    drops = default_drops(3, None, 10)
+    h = jc.simulate(jc.rest_state(32), jc.WaterParams(), 10, drops=drops).height
+    for k in range(3):
+        keep = np.arange(3) != k
+        fewer = jc.Drops(np.asarray(drops.center)[keep], np.asarray(drops.radius)[keep],
+                         np.asarray(drops.strength)[keep], np.asarray(drops.step)[keep])
+        h_k = jc.simulate(jc.rest_state(32), jc.WaterParams(), 10, drops=fewer).height
+        assert np.abs(np.asarray(h) - np.asarray(h_k)).max() > 1e-4
 
 
 SMALL_N, SMALL_STEPS = 64, 40  # the CLI round trip's pool: its compiled programs are shared
@@ -62,22 +94,40 @@ SMALL_N, SMALL_STEPS = 64, 40  # the CLI round trip's pool: its compiled program
 def _small_pool(count):
     from jaxcaustics.drops import default_drops
 
-    return default_drops(count, None, SMALL_STEPS)
+    return default_drops(count, None, SMALL_STEPS)  # falls at steps 0, 8 (, 20)
 
 
-def test_fall_times_recovered():
-    drops = _small_pool(2)  # fall at steps 0 and 20
-    target = _pool_target(drops, SMALL_N, SMALL_STEPS)
-    fit = inv.fit_drops(target, 2, steps=SMALL_STEPS)
-    true = _rows(drops)
+@pytest.fixture(scope="module")
+def pool_png(tmp_path_factory):
+    """`jaxcaustics simulate` of the small default pool: (floor caustics PNG, heights PNG)."""
+    from jaxcaustics import cli
+
+    folder = tmp_path_factory.mktemp("pool")
+    floor, heights = folder / "floor.png", folder / "heights.png"
+    assert cli.main(["simulate", "--size", str(SMALL_N), "--steps", str(SMALL_STEPS), "--drops",
+                     "2", "--out", str(heights), "--caustics", str(floor), "--quiet"]) == 0
+    return floor, heights
+
+
+@pytest.fixture(scope="module")
+def pool_fit(pool_png):
+    """The default fit of the PNG (8-bit, clipped at 2: saturated folds) with 2 drops; the
+    CLI round trip below runs the same fit through `jaxcaustics fit` (same programs)."""
+    return inv.fit_drops(pool_png[0], 2, steps=SMALL_STEPS)
+
+
+def test_fall_times_recovered(pool_fit):
+    fit, true = pool_fit, _rows(_small_pool(2))
     got = _matched(true, fit.theta)
     assert fit.theta.shape == (2, 5) and fit.fall_time is not None
     np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 3.0)
     center_err, strength_err = recovery(true, fit.theta)
     assert center_err < 0.02 and strength_err < 0.1, fit.theta
     assert fit.successful and fit.caustic_error < fit.success_error
-    # fit_time=False pins every drop to step 0: (M, 4) rows, and it cannot match this pool
-    pinned = inv.fit_drops(target, 2, steps=SMALL_STEPS, starts=1, fit_time=False)
+    # fit_time=False pins every drop to step 0: (M, 4) rows, and even from the fitted centres,
+    # radii and strengths it cannot match this pool
+    pinned = inv.fit_drops(fit.target, 2, steps=SMALL_STEPS, starts=1, fit_time=False,
+                           init=fit.theta[:, :4], schedule=((SMALL_N, 0.0),))
     assert pinned.theta.shape == (2, 4) and pinned.fall_time is None
     assert pinned.loss > 10 * fit.loss and not pinned.successful
 
@@ -87,9 +137,13 @@ FOUR = jc.Drops([[-0.4, -0.35], [0.35, 0.3], [0.4, -0.4], [-0.35, 0.4]], 0.1, 0.
 
 
 @pytest.mark.parametrize("count", [2, 4])
-def test_drops_auto_picks_the_count(count):
-    drops = _small_pool(2) if count == 2 else FOUR
-    fit = inv.fit_drops(_pool_target(drops, SMALL_N, SMALL_STEPS), "auto", steps=SMALL_STEPS)
+def test_drops_auto_picks_the_count(count, pool_png):
+    if count == 2:
+        drops, target = _small_pool(2), pool_png[0]
+    else:
+        drops, target = FOUR, _pool_target(FOUR, SMALL_N, SMALL_STEPS)
+    # max_drops=5 for both: one compiled coarse program (5 candidate slots) serves them
+    fit = inv.fit_drops(target, "auto", steps=SMALL_STEPS, max_drops=5)
     assert fit.theta.shape[0] == count, fit.count_losses
     losses = np.asarray(fit.count_losses)  # coarse loss with 0, 1, 2, ... drops, last refused
     gain = inv.drops.AUTO_FACTOR * losses[0]
@@ -99,46 +153,51 @@ def test_drops_auto_picks_the_count(count):
 
 
 def test_unreachable_target_is_not_successful():
-    fit = inv.fit_drops(inv.logo_target(32), 1, steps=10, starts=1, max_steps=20,
-                        schedule=((32, 0.0),))
+    # the programs of test_inverse.py's one-drop fit (32², 15 steps, one stage, 60 steps)
+    fit = inv.fit_drops(inv.logo_target(32), 1, steps=15, starts=1, max_steps=60,
+                        schedule=((32, 0.0),), init=np.array([[0.0, 0.0, 0.1, 0.02, 3.0]]))
     assert fit.result != "successful" and not fit.successful
     assert fit.caustic_error >= fit.success_error
     assert fit.result in ("not_matched", "max_steps_reached")
     assert fit.to_json()["result"] == fit.result
 
 
-def test_saturated_png_target_is_fitted_with_the_clip():
-    drops = _small_pool(2)
+def test_saturated_png_target_is_fitted_with_the_clip(pool_fit):
+    drops, fit = _small_pool(2), pool_fit
     raw = _pool_target(drops, SMALL_N, SMALL_STEPS)
     assert raw.max() > 2.5  # the folds are brighter than a PNG keeps ([0, 2])
     target = inv.prepare_target(np.minimum(raw, 2.0))
     level = inv.targets.saturation_level(target)
     assert np.isfinite(level) and level == pytest.approx(target.max())
     assert inv.targets.saturation_level(inv.prepare_target(raw)) == np.inf
-    fit = inv.fit_drops(target, 2, steps=SMALL_STEPS)
+    # the PNG's target is clipped alike (and quantised to 8 bits): the fit clips its model
+    png_level = inv.targets.saturation_level(fit.target)
+    assert np.isfinite(png_level) and png_level == pytest.approx(level, rel=0.02)
     assert recovery(_rows(drops), fit.theta)[0] < 0.02, fit.theta
     assert fit.successful, (fit.result, fit.caustic_error)
-    assert fit.image.max() == pytest.approx(level, rel=0.05)  # the model clipped alike
+    assert fit.image.max() == pytest.approx(png_level, rel=0.05)  # the model clipped alike
 
 
-def test_cli_round_trip_on_a_small_pool(tmp_path):
+def test_cli_round_trip_on_a_small_pool(pool_png, tmp_path):
     from jaxcaustics import cli
 
-    floor, heights = tmp_path / "floor.png", tmp_path / "heights.png"
-    assert cli.main(["simulate", "--size", "64", "--steps", "40", "--drops", "2", "--out",
-                     str(heights), "--caustics", str(floor), "--quiet"]) == 0
+    floor, _ = pool_png
     out, plot = tmp_path / "fit.json", tmp_path / "fit.png"
-    assert cli.main(["fit", str(floor), "--drops", "2", "--steps", "40", "--out", str(out),
-                     "--plot", str(plot), "--quiet"]) == 0
+    # the defaults spelt out (the fixture's fit: its compiled programs serve this one)
+    assert cli.main(["fit", str(floor), "--drops", "2", "--steps", str(SMALL_STEPS), "--size",
+                     str(SMALL_N), "--starts", "4", "--solver", "levenberg-marquardt", "--out",
+                     str(out), "--plot", str(plot), "--quiet"]) == 0
     data = json.loads(out.read_text())
-    from jaxcaustics.drops import default_drops
-
-    true = _rows(default_drops(2, None, 40))
+    true = _rows(_small_pool(2))
+    assert all(set(d) == {"center", "radius", "strength", "step"} for d in data["drops"])
     got = _matched(true, np.array([d["center"] + [d["radius"], d["strength"], d["step"]]
                                    for d in data["drops"]]))
     np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.02)
     np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 3.0)
     np.testing.assert_allclose(got[:, 3], true[:, 3], rtol=0.1)
     assert data["result"] == "successful" and data["caustic_error"] < data["success_error"]
-    assert data["size"] == 64 and data["steps"] == 40 and len(data["stage_ends"]) >= 1
-    assert jc.read_image(plot).ndim == 3
+    assert data["size"] == SMALL_N and data["steps"] == SMALL_STEPS
+    assert len(data["stage_ends"]) >= 1 and data["history"] and np.isfinite(data["loss"])
+    img = jc.read_image(plot)
+    assert img.ndim == 3 and img.shape[2] in (3, 4)
+    assert img.shape[1] > 2 * img.shape[0]  # three panels side by side
