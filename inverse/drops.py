@@ -381,9 +381,10 @@ def fit_drops(
     relaxation, `inverse.model`) onto resting water, then `steps` updates of `water` run on
     an `(size, size)` grid; the floor caustics under `optics` are compared with the target at
     each stage of a coarse-to-fine `schedule` (coarser water in space and time, lower map
-    resolution and blur first). Starts come from the target's caustic rings (`inverse.rings`:
-    centres and fall times before any gradient step); the best start after the coarse stages
-    is refined at full resolution.
+    resolution and blur first). Starts come from the target's caustic rings (the space-time
+    matched filter `inverse.init.space_time_drops`: centres, fall times, signs and radii
+    before any gradient step); the best start after the coarse stages is refined at full
+    resolution.
 
     **Arguments:**
 
