@@ -10,8 +10,10 @@ from .drops import (
 )
 from .rings import detect_rings as detect_rings, ring_drops as ring_drops
 from .batch import (
+    DropBatch as DropBatch,
     HeightfieldBatch as HeightfieldBatch,
     device_mesh as device_mesh,
+    fit_drops_batch as fit_drops_batch,
     fit_heightfield_batch as fit_heightfield_batch,
 )
 from .freeform import HeightfieldFit as HeightfieldFit, fit_heightfield as fit_heightfield

@@ -10,16 +10,21 @@ array arguments, and the starts of a stage run one after the other through it.
 
 from __future__ import annotations
 
+import time
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
 
-from ._solve import blur, solve
+from ._solve import blur, blur_matrix, make_solver, solve
 from .losses import residual as image_residual, saturate
 from .model import render_drops
 from .params import constrain
+from .targets import resample
 
 
 class StageConfig(eqx.Module):
@@ -50,9 +55,8 @@ def stage_image(z, mask, blur_m, water, optics, bounds, level, config: StageConf
     return blur(saturate(img, level), blur_m)
 
 
-@eqx.filter_jit
-def fit_stage(z0, mask, target, blur_m, water, optics, bounds, level, floor, solver,
-              config: StageConfig):
+def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, solver,
+                config: StageConfig):
     """One start's solve of one stage: `z0` `(M, K)` → `(z, status, steps, history, loss, image)`.
 
     `mask` `(M,)` multiplies the strengths (0 pins a drop out: `--drops auto` shares one
@@ -70,6 +74,10 @@ def fit_stage(z0, mask, target, blur_m, water, optics, bounds, level, floor, sol
     r = residual(z, args)
     img = stage_image(z, mask, blur_m, water, optics, bounds, level, config)
     return z, status, k, hist, jnp.sum(r * r), img
+
+
+fit_stage = eqx.filter_jit(stage_solve)
+"""`stage_solve` compiled (one program per stage shape)."""
 
 
 def stage_water(water: jc.WaterParams, factor: int) -> jc.WaterParams:
@@ -118,3 +126,159 @@ def check_schedule(schedule, resolution: int, size: int) -> tuple:
         raise ValueError(f"the last schedule stage must be the target resolution {resolution} "
                          f"with factor 1, got {stages[-1]}")
     return tuple(out)
+
+
+STALL_STEPS, STALL_RTOL = 3, 0.01
+"""A stage also ends, as converged, when its loss fell by less than 1 % over the last 3
+solver steps (`inverse._solve.solve`): the slow creep at the noise floor of a quantised
+target, where float32 steps never meet the solver's own tolerances."""
+
+CONVERGED_ERROR = 0.02
+"""A stage also ends, as converged, once its loss is at most `CONVERGED_ERROR²` times flat
+water's (a caustic error of 2 % at the stage's resolution): an absolute tolerance."""
+
+COARSE_ACCEPT = 0.25
+"""Starts are tried in order; once one reaches a coarse loss below this fraction of flat
+water's, the remaining starts of that stage are skipped (the coarse water's own dispersion
+leaves about 0.2 at the true drops of the default pool)."""
+
+
+class Stages:
+    """Per-stage data (targets, blur, coarse water, configuration) built once; `run(k, z,
+    mask)` solves stage `k` from one start through its compiled program."""
+
+    def __init__(self, target, schedule, n, steps, water, optics, bounds, level, solver, rtol,
+                 atol, bi, max_steps, dtype):
+        self.stages = []
+        for k, (rk, sigma, fk) in enumerate(schedule):
+            last = k == len(schedule) - 1
+            tol = 1.0 if last else 10.0
+            t = stage_target(target, rk, sigma)
+            self.stages.append(dict(
+                target=jnp.asarray(t, dtype), target_np=t,
+                blur=blur_matrix(rk, sigma, dtype),
+                water=stage_water(water, fk),
+                solver=make_solver(solver, rtol * tol, atol * tol),
+                floor=jnp.asarray(CONVERGED_ERROR**2 * float(np.mean((t / t.mean() - 1) ** 2)),
+                                  dtype),
+                config=StageConfig(n // fk, max(1, round(steps / fk)) if steps else 0, steps, rk,
+                                   bool(bi), max_steps, STALL_STEPS, STALL_RTOL),
+            ))
+        self.optics, self.bounds = optics, bounds
+        self.level = jnp.asarray(level, dtype)
+        self.dtype = dtype
+
+    def flat_loss(self, k) -> float:
+        t = self.stages[k]["target_np"]
+        return float(np.mean((t / t.mean() - 1) ** 2))
+
+    def __call__(self, k, z, mask) -> dict:
+        s = self.stages[k]
+        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(
+            jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"], s["blur"],
+            s["water"], self.optics, self.bounds, self.level, s["floor"], s["solver"],
+            s["config"]))
+        return {"z": np.asarray(z), "status": int(st), "steps": int(ks),
+                "history": np.asarray(hist), "loss": float(loss), "image": np.asarray(img)}
+
+
+def stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarray:
+    t = resample(target, resolution)
+    b = np.asarray(blur_matrix(resolution, sigma, jnp.float32), np.float64)
+    return b @ t @ b.T
+
+
+def solve_each(problems):
+    """`descend`'s solve, one start at a time through each problem's compiled stage."""
+
+    def solve(k, items):
+        return [problems[b].run(k, z, np.ones(problems[b].n_drops)) for b, z in items]
+
+    return solve
+
+
+def descend(problems, zs, first, solve) -> list:
+    """The coarse-to-fine stages of a batch of fits with the same options and schedule.
+
+    `zs[b]` are problem `b`'s starts (unconstrained `(M, K)` arrays); `solve(k, items)` solves
+    stage `k` from each `(b, z)` of `items` and returns their outcome dicts (`Stages`), in
+    order. Every stage tries the starts in order, a problem's remaining starts skipped once
+    one reaches `COARSE_ACCEPT` of flat water's loss; the last stage refines the best.
+
+    `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,
+    `callback`, `verbose`, `progress`).
+
+    **Returns:** per problem a dict: the last stage's `z`, `image`, `status`; `history`,
+    `stage_ends`, `steps` (solver steps of the chosen start), `start_losses`,
+    `stage_seconds`, `flats` (flat water's loss per stage).
+    """
+    from tqdm.auto import tqdm
+
+    p0, count = problems[0], len(problems)
+    schedule = p0.schedule
+    zs = [list(z) for z in zs]
+    ticks = sum(len(zs[0]) if k < len(schedule) - 1 else 1 for k in range(first, len(schedule)))
+    bar = tqdm(total=count * ticks, desc="fit drops", unit="solve", disable=not p0.progress,
+               leave=False)
+    histories = [[] for _ in problems]
+    stage_ends = [[] for _ in problems]
+    flats = [[] for _ in problems]
+    total_steps = [0] * count
+    start_losses = [np.zeros(len(z)) for z in zs]
+    stage_seconds = []
+    try:
+        for k in range(first, len(schedule)):
+            rk, sigma, fk = schedule[k]
+            last = k == len(schedule) - 1
+            t_stage = time.perf_counter()
+            for b in range(count):
+                if last and len(zs[b]) > 1:
+                    zs[b] = [zs[b][int(np.argmin(start_losses[b]))]]
+            outs = [[] for _ in problems]
+            done = [False] * count
+            for j in range(max(len(z) for z in zs)):
+                todo = [b for b in range(count) if not done[b] and j < len(zs[b])]
+                if not todo:
+                    break
+                for b, o in zip(todo, solve(k, [(b, zs[b][j]) for b in todo])):
+                    outs[b].append(o)
+                    bar.update(1)
+                    if not last and o["loss"] < COARSE_ACCEPT * problems[b].run.flat_loss(k):
+                        done[b] = True
+                        bar.update(len(zs[b]) - j - 1)
+                bar.set_postfix(stage=k, loss=f"{min(o['loss'] for o in outs[todo[0]]):.3e}")
+            stage_seconds.append(time.perf_counter() - t_stage)
+            for b, p in enumerate(problems):
+                losses = np.asarray([o["loss"] for o in outs[b]])
+                finite = np.where(np.isfinite(losses), losses, np.inf)
+                if not last:
+                    start_losses[b] = finite
+                best = int(np.argmin(finite))
+                zs[b] = [o["z"] for o in outs[b]]
+                h = outs[b][best]["history"]
+                histories[b].append(h[np.isfinite(h)])
+                stage_ends[b].append(sum(len(x) for x in histories[b]) - 1)
+                flats[b].append(p.run.flat_loss(k))
+                total_steps[b] += outs[b][best]["steps"]
+                info = {"stage": k, "resolution": rk, "sigma": sigma, "factor": fk,
+                        "losses": losses.tolist(), "loss": float(finite[best]),
+                        "steps": [o["steps"] for o in outs[b]], "seconds": stage_seconds[-1],
+                        "image": outs[b][best]["image"],
+                        "theta": np.asarray(constrain(jnp.asarray(zs[b][best]), p.bounds, p.steps))}
+                if p.callback is not None:
+                    p.callback(info)
+                if p.verbose:
+                    who = f"target {b}, " if count > 1 else ""
+                    bar.write(f"  {who}stage {k}: {rk}² map σ={sigma:g} px, water /{fk}: best "
+                              f"loss {finite[best]:.3e}, {outs[b][best]['steps']} steps "
+                              f"({stage_seconds[-1]:.1f} s, {len(losses)} starts)")
+    finally:
+        bar.close()
+    out = []
+    for b in range(count):
+        o = outs[b][0]  # the last stage refines one start
+        out.append({"z": o["z"], "image": o["image"], "status": o["status"],
+                    "history": np.concatenate(histories[b]), "stage_ends": tuple(stage_ends[b]),
+                    "steps": total_steps[b], "start_losses": start_losses[b],
+                    "stage_seconds": tuple(stage_seconds), "flats": tuple(flats[b])})
+    return out

@@ -1,6 +1,7 @@
-"""Batches of freeform fits sharded over devices: a `Mesh` over `jax.devices()`, the batch axis
-split with `NamedSharding(mesh, P("batch"))`, each device running its own shard
-(`jax.shard_map` of the same chunk of descent steps `fit_heightfield` runs).
+"""Batches of fits sharded over devices: a `Mesh` over `jax.devices()`, the batch axis split
+with `NamedSharding(mesh, P("batch"))`, each device running its own shard with `jax.shard_map`
+— of the same chunk of descent steps `fit_heightfield` runs (`fit_heightfield_batch`), or of
+the same stage solve `fit_drops` runs, one problem after another (`fit_drops_batch`).
 
 The same code runs on several host CPU devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=K`), on GPUs, or across hosts after
@@ -10,16 +11,20 @@ The same code runs on several host CPU devices
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxcaustics._checks import check_callable, check_bool
 
 from . import _design as core
+from ._stages import stage_solve
+from .drops import DropFit, _setup, _starts, descend, finish, fit_drops
 from .freeform import HeightfieldFit, make_plan, read_target, result, run
 
 AXIS = "batch"
@@ -130,5 +135,142 @@ def held_rows(x) -> dict:
     return out
 
 
-__all__ = ["HeightfieldBatch", "HeightfieldFit", "device_mesh", "fit_heightfield_batch",
-           "held_rows", "shard_batch"]
+@eqx.filter_jit
+def _local_stage(rows, shared, solver, config):
+    """One device's stage solves: `rows = (z, mask, target, level, floor, active)` with a
+    leading axis, solved one after another (`lax.map` of `fit_drops`' `stage_solve`);
+    inactive rows are skipped (`lax.cond`: zeros)."""
+    blur_m, water, optics, bounds = shared
+
+    def one(row):
+        z, mask, target, level, floor, active = row
+
+        def go():
+            return stage_solve(z, mask, target, blur_m, water, optics, bounds, level, floor,
+                               solver, config)
+
+        shapes = jax.eval_shape(go)
+        return jax.lax.cond(active, go,
+                            lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
+
+    return jax.lax.map(one, rows)
+
+
+def _sharded_stage(rows, shared, solver, config, mesh):
+    """Stage solves of a batch sharded over `mesh`: each device runs `_local_stage` on the
+    rows it holds (dispatched to every device before any result is awaited, so the devices
+    work at once); **returns** the outputs as arrays sharded like `rows`.
+
+    (Not `shard_map`: lineax's linear solves inside it compare operator structures that carry
+    the manual mesh with vector structures that do not, and refuse — patrick-kidger/lineax
+    issue 185. A `vmap` over the devices' rows under `jit` partitions correctly but ran 3×
+    slower than a loop over the targets.)"""
+    sharding = NamedSharding(mesh, P(AXIS))
+    local = [jax.tree.map(lambda x: x.addressable_shards[k].data, rows)
+             for k in range(len(rows[0].addressable_shards))]
+    devices = [s.device for s in rows[0].addressable_shards]
+    outs = [_local_stage(r, jax.device_put(shared, dev), solver, config)
+            for r, dev in zip(local, devices)]
+    leaves = [jax.tree.leaves(o) for o in outs]
+    treedef = jax.tree.structure(outs[0])
+    glob = []
+    for k in range(len(leaves[0])):
+        parts = [lv[k] for lv in leaves]
+        shape = (rows[0].shape[0],) + parts[0].shape[1:]
+        glob.append(jax.make_array_from_single_device_arrays(shape, sharding, parts))
+    return jax.tree.unflatten(treedef, glob)
+
+
+@dataclasses.dataclass(frozen=True)
+class DropBatch:
+    """The result of `fit_drops_batch`: `fits` (one `DropFit` per target, in order),
+    `devices`, `shards` (per device, the batch rows of the last stage's solutions it held;
+    padding rows included), `wall_time` (seconds)."""
+
+    fits: list
+    devices: tuple
+    shards: tuple
+    wall_time: float
+
+
+def fit_drops_batch(targets, n_drops, *, steps: int, devices=None, **options) -> DropBatch:
+    """`fit_drops` on a batch of targets, the batch sharded across devices.
+
+    Every stage solves one start of every target at once: the rows (starts, stage targets,
+    saturation levels, tolerances) sharded along the batch axis, each device solving its
+    rows one after another through `fit_drops`' own stage solve; a target whose start was
+    accepted skips its remaining starts (its rows go inactive), as in `fit_drops`.
+
+    **Arguments:**
+
+    - `targets`: a sequence of images (arrays or paths, each as `fit_drops`' `target`), all
+      prepared to the same resolution (`resolution`, default the first target's size).
+    - `n_drops`: drops per target, an integer >= 0 (`"auto"` is not batched: counts differ).
+    - `steps`, `**options`: `fit_drops`' options, the same for every target (`callback`
+      is called per target and stage).
+    - `devices`: the devices to shard over (default `jax.devices()`); the batch is padded to
+      a multiple of their number (inactive rows).
+
+    **Returns:** a `DropBatch`; its fits equal `fit_drops`' one by one (to round-off).
+    """
+    started = time.perf_counter()
+    if isinstance(n_drops, str):
+        raise ValueError(f"n_drops must be an integer >= 0 for a batch (not 'auto'), got {n_drops!r}")
+    if isinstance(targets, (str, bytes)) or not hasattr(targets, "__len__") or len(targets) == 0:
+        raise ValueError("targets must be a non-empty sequence of images or a (B, H, H) array")
+    defaults = {k: v.default for k, v in inspect.signature(fit_drops).parameters.items()
+                if v.kind is inspect.Parameter.KEYWORD_ONLY and k != "steps"}
+    unknown = sorted(set(options) - set(defaults))
+    if unknown:
+        raise TypeError(f"fit_drops_batch got unknown options {unknown}")
+    opts = defaults | options
+    problems = []
+    for k, t in enumerate(targets):
+        try:
+            problems.append(_setup(t, n_drops, steps=steps, **opts))
+        except (ValueError, TypeError) as e:
+            raise type(e)(f"targets[{k}]: {e}") from None
+        opts["resolution"] = problems[0].target.shape[0]
+    mesh = device_mesh(devices)
+    count = len(problems)
+    if problems[0].n_drops == 0:
+        fits = [fit_drops(p.target, 0, steps=steps) for p in problems]
+        return DropBatch(fits, tuple(str(d) for d in mesh.devices.flat), (),
+                         time.perf_counter() - started)
+    zs = [_starts(p) for p in problems]
+    padded = -(-count // mesh.size) * mesh.size
+    first = problems[0]
+    held = {}
+
+    def solve(k, items):
+        stage = first.run.stages[k]
+        z0 = np.zeros((padded,) + np.shape(items[0][1]))
+        active = np.zeros(padded, bool)
+        for b, z in items:
+            z0[b], active[b] = z, True
+        pad = list(range(count)) + [count - 1] * (padded - count)
+        dtype = first.dtype
+        rows = (z0, np.ones((padded, first.n_drops)),
+                np.stack([problems[b].run.stages[k]["target_np"] for b in pad]),
+                np.stack([float(problems[b].run.level) for b in pad]),
+                np.stack([float(problems[b].run.stages[k]["floor"]) for b in pad]))
+        rows = tuple(shard_batch(jnp.asarray(x, dtype), mesh) for x in rows)
+        rows += (shard_batch(jnp.asarray(active), mesh),)
+        shared = (stage["blur"], stage["water"], first.optics, first.bounds)
+        out = jax.block_until_ready(_sharded_stage(rows, shared, stage["solver"],
+                                                   stage["config"], mesh))
+        held.clear()
+        held.update(held_rows(out[0]))
+        z, st, ks, hist, loss, img = (np.asarray(x) for x in out)
+        return [{"z": z[b], "status": int(st[b]), "steps": int(ks[b]), "history": hist[b],
+                 "loss": float(loss[b]), "image": img[b]} for b, _ in items]
+
+    outs = descend(problems, zs, 0, solve)
+    fits = [finish(p, o, started) for p, o in zip(problems, outs)]
+    return DropBatch(fits=fits, devices=tuple(str(d) for d in mesh.devices.flat),
+                     shards=tuple(held.get(str(d), ()) for d in mesh.devices.flat),
+                     wall_time=time.perf_counter() - started)
+
+
+__all__ = ["DropBatch", "DropFit", "HeightfieldBatch", "HeightfieldFit", "device_mesh",
+           "fit_drops_batch", "fit_heightfield_batch", "held_rows", "shard_batch"]

@@ -6,7 +6,6 @@ import dataclasses
 import time
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,15 +20,17 @@ from jaxcaustics._checks import (
 from jaxcaustics.metrics import caustic_error
 
 from . import init as _init
-from ._solve import STATUS, blur_matrix, make_solver
-from ._stages import (StageConfig, check_schedule, default_schedule as default_schedule,
-                      fit_stage, stage_water)
+from ._solve import STATUS, make_solver
+from ._stages import (COARSE_ACCEPT as COARSE_ACCEPT, CONVERGED_ERROR as CONVERGED_ERROR,
+                      STALL_RTOL as STALL_RTOL, STALL_STEPS as STALL_STEPS, Stages,
+                      check_schedule, default_schedule as default_schedule, descend,
+                      solve_each)
 from .config import Optics
 from .losses import loss as image_loss, ssim_psnr
 from .model import render_drops
 from .params import Bounds, check_theta, constrain, unconstrain
 from .rings import ring_drops
-from .targets import load_target, prepare_target, resample, saturation_level
+from .targets import load_target, prepare_target, saturation_level
 
 SUCCESS_ERROR = 0.1
 """A fit is `"successful"` only when its solver converged and its caustic error
@@ -40,20 +41,6 @@ AUTO_FACTOR = 0.05
 coarse-stage loss by at least this fraction of flat water's loss (`loss_m ≤ loss_(m−1) −
 0.05 · loss_0`): a real drop of `M` equal ones explains about `1/M` of it, a spurious one
 only what the coarse model's own error leaves."""
-
-STALL_STEPS, STALL_RTOL = 3, 0.01
-"""A stage also ends, as converged, when its loss fell by less than 1 % over the last 3
-solver steps (`inverse._solve.solve`): the slow creep at the noise floor of a quantised
-target, where float32 steps never meet the solver's own tolerances."""
-
-CONVERGED_ERROR = 0.02
-"""A stage also ends, as converged, once its loss is at most `CONVERGED_ERROR²` times flat
-water's (a caustic error of 2 % at the stage's resolution): an absolute tolerance."""
-
-COARSE_ACCEPT = 0.25
-"""Starts are tried in order; once one reaches a coarse loss below this fraction of flat
-water's, the remaining starts of that stage are skipped (the coarse water's own dispersion
-leaves about 0.2 at the true drops of the default pool)."""
 
 AUTO_PATIENCE = 2
 """`n_drops="auto"` stops after this many ring candidates in a row that do not earn their
@@ -320,6 +307,73 @@ def fit_drops(
     **Returns:** a `DropFit`.
     """
     started = time.perf_counter()
+    p = _setup(target, n_drops, steps=steps, size=size, resolution=resolution, water=water,
+               optics=optics, init=init, solver=solver, starts=starts, fit_time=fit_time,
+               brightness_independent=brightness_independent, schedule=schedule,
+               bounds=bounds, max_steps=max_steps, rtol=rtol, atol=atol, seed=seed,
+               callback=callback, verbose=verbose, dtype=dtype, success_error=success_error,
+               saturation=saturation, progress=progress, max_drops=max_drops,
+               auto_factor=auto_factor)
+    count_losses, first = (), 0
+    if p.auto:
+        zs, count_losses = _auto_count(p)
+        first = 1 if len(p.schedule) > 1 else 0
+    if p.n_drops == 0:
+        return _result(np.zeros((0, p.k_cols)), p.target, np.ones_like(p.target),
+                       p.brightness_independent, "successful", "successful", p.success_error,
+                       [], (), 0, started, np.zeros(1), str(p.solver), count_losses, (),
+                       p.schedule, ())
+    if not p.auto:
+        zs = _starts(p)
+    out = descend([p], [zs], first, solve_each([p]))[0]
+    return finish(p, out, started, count_losses)
+
+
+def finish(p, out: dict, started: float, count_losses=()) -> DropFit:
+    """The `DropFit` of one problem's `descend` outcome."""
+    theta = np.asarray(constrain(jnp.asarray(out["z"]), p.bounds, p.steps), np.float64)
+    return _result(theta, p.target, np.asarray(out["image"], np.float64),
+                   p.brightness_independent, STATUS[out["status"]], None, p.success_error,
+                   out["history"], out["stage_ends"], out["steps"], started,
+                   out["start_losses"], str(p.solver), count_losses, out["stage_seconds"],
+                   p.schedule, out["flats"])
+
+
+@dataclasses.dataclass
+class _Setup:
+    """One target's checked fit (`fit_drops`' options after checking, its stage data)."""
+
+    target: np.ndarray
+    n_drops: object
+    auto: bool
+    steps: int
+    n: int
+    schedule: tuple
+    water: jc.WaterParams
+    optics: Optics
+    bounds: Bounds
+    init: object
+    solver: object
+    starts: int
+    fit_time: bool
+    brightness_independent: bool
+    success_error: float
+    max_drops: int
+    auto_factor: float
+    callback: object
+    verbose: bool
+    progress: bool
+    rng: np.random.Generator
+    k_cols: int
+    dtype: object
+    run: Stages
+
+
+def _setup(target, n_drops, *, steps, size, resolution, water, optics, init, solver, starts,
+           fit_time, brightness_independent, schedule, bounds, max_steps, rtol, atol, seed,
+           callback, verbose, dtype, success_error, saturation, progress, max_drops,
+           auto_factor) -> _Setup:
+    """Check every argument of `fit_drops` (before any work) and build the stage data."""
     auto = isinstance(n_drops, str)
     if auto:
         if n_drops != "auto":
@@ -371,153 +425,51 @@ def fit_drops(
     else:
         level = float(check_scalar("saturation", saturation, gt=1))
     dtype = dtype or jnp.result_type(float)
-    rng = np.random.default_rng(seed)
-    k_cols = 5 if fit_time else 4
-    run = _Stages(target, schedule, n, steps, water, optics, bounds, level, solver, rtol, atol,
+    run = Stages(target, schedule, n, steps, water, optics, bounds, level, solver, rtol, atol,
                   brightness_independent, max_steps, dtype)
-
-    count_losses = ()
-    first = 0
-    if auto:
-        found = ring_drops(target, None, steps, n, coupling=float(np.asarray(water.coupling)),
-                           radius=START_RADIUS)[:max_drops]
-        m_pad = max(1, found.shape[0])
-        base = _ring_starts(target, m_pad, 1, n, steps, water, bounds, fit_time, rng, found)[0]
-        z_all = np.asarray(unconstrain(base, bounds, steps))
-        losses, z_cur, active, misses, last_miss = [run.flat_loss(0)], z_all.copy(), [], 0, None
-        for j in range(m_pad):
-            trial = active + [j]
-            mask = np.zeros(m_pad)
-            mask[trial] = 1.0
-            out = run(0, z_cur, mask)
-            if verbose:
-                print(f"  auto: candidate {j} with {len(active)} drops: coarse loss {out['loss']:.3e}")
-            if out["loss"] <= losses[-1] - auto_factor * losses[0]:
-                active, misses, last_miss = trial, 0, None
-                z_cur[trial] = out["z"][trial]
-                losses.append(out["loss"])
-            else:  # a spurious candidate (an echo, an inner ring): try the next ones
-                misses, last_miss = misses + 1, out["loss"]
-                if misses >= AUTO_PATIENCE:
-                    break
-        if last_miss is not None:
-            losses.append(last_miss)
-        chosen = len(active)
-        z_cur = z_cur[active]
-        count_losses = tuple(float(v) for v in losses)
-        n_drops = chosen
-        zs = [z_cur]
-        first = 1 if len(schedule) > 1 else 0
-    if n_drops == 0:
-        theta = np.zeros((0, k_cols))
-        image = np.ones_like(target)
-        return _result(theta, target, image, brightness_independent, "successful", "successful",
-                       success_error, [], (), 0, started, np.zeros(1), str(solver),
-                       count_losses, (), schedule, ())
-    if not auto:
-        thetas = _init_thetas(init, target, n_drops, starts, n, steps, water, optics, bounds,
-                              fit_time, rng, dtype)
-        zs = [np.asarray(unconstrain(t, bounds, steps)) for t in thetas]
-
-    from tqdm.auto import tqdm
-
-    ticks = sum(len(zs) if k < len(schedule) - 1 else 1 for k in range(first, len(schedule)))
-    bar = tqdm(total=ticks, desc="fit drops", unit="solve", disable=not progress, leave=False)
-    histories, stage_ends, stage_seconds, total_steps, flats = [], [], [], 0, []
-    start_losses = np.zeros(len(zs))
-    ones = np.ones(n_drops)
-    try:
-        for k in range(first, len(schedule)):
-            rk, sigma, fk = schedule[k]
-            last = k == len(schedule) - 1
-            t_stage = time.perf_counter()
-            if last and len(zs) > 1:
-                zs = [zs[int(np.argmin(start_losses))]]
-            outs = []
-            for j, z in enumerate(zs):
-                outs.append(run(k, z, ones))
-                bar.update(1)
-                bar.set_postfix(stage=k, loss=f"{min(o['loss'] for o in outs):.3e}")
-                if not last and outs[-1]["loss"] < COARSE_ACCEPT * run.flat_loss(k):
-                    bar.update(len(zs) - j - 1)
-                    break
-            losses = np.asarray([o["loss"] for o in outs])
-            finite = np.where(np.isfinite(losses), losses, np.inf)
-            if not last:
-                start_losses = finite
-            best = int(np.argmin(finite))
-            zs = [o["z"] for o in outs]
-            h = outs[best]["history"]
-            histories.append(h[np.isfinite(h)])
-            stage_ends.append(sum(len(x) for x in histories) - 1)
-            flats.append(run.flat_loss(k))
-            total_steps += outs[best]["steps"]
-            status = outs[best]["status"]
-            stage_seconds.append(time.perf_counter() - t_stage)
-            info = {"stage": k, "resolution": rk, "sigma": sigma, "factor": fk,
-                    "losses": losses.tolist(), "loss": float(finite[best]),
-                    "steps": [o["steps"] for o in outs], "seconds": stage_seconds[-1],
-                    "image": outs[best]["image"],
-                    "theta": np.asarray(constrain(jnp.asarray(zs[best]), bounds, steps))}
-            if callback is not None:
-                callback(info)
-            if verbose:
-                bar.write(f"  stage {k}: {rk}² map σ={sigma:g} px, water /{fk}: best loss "
-                          f"{finite[best]:.3e}, {outs[best]['steps']} steps "
-                          f"({stage_seconds[-1]:.1f} s, {len(losses)} starts)")
-    finally:
-        bar.close()
-    theta = np.asarray(constrain(jnp.asarray(zs[best]), bounds, steps), np.float64)
-    image = np.asarray(outs[best]["image"], np.float64)
-    return _result(theta, target, image, brightness_independent, STATUS[status], None,
-                   success_error, np.concatenate(histories), tuple(stage_ends), total_steps,
-                   started, start_losses, str(solver), count_losses, tuple(stage_seconds),
-                   schedule, tuple(flats))
+    return _Setup(target, n_drops, auto, steps, n, schedule, water, optics, bounds, init, solver,
+                  starts, fit_time, brightness_independent, success_error, max_drops,
+                  auto_factor, callback, verbose, progress, np.random.default_rng(seed),
+                  5 if fit_time else 4, dtype, run)
 
 
-class _Stages:
-    """Per-stage data (targets, blur, coarse water, configuration) built once; `run(k, z,
-    mask)` solves stage `k` from one start through its compiled program."""
-
-    def __init__(self, target, schedule, n, steps, water, optics, bounds, level, solver, rtol,
-                 atol, bi, max_steps, dtype):
-        self.stages = []
-        for k, (rk, sigma, fk) in enumerate(schedule):
-            last = k == len(schedule) - 1
-            tol = 1.0 if last else 10.0
-            t = _stage_target(target, rk, sigma)
-            self.stages.append(dict(
-                target=jnp.asarray(t, dtype), target_np=t,
-                blur=blur_matrix(rk, sigma, dtype),
-                water=stage_water(water, fk),
-                solver=make_solver(solver, rtol * tol, atol * tol),
-                floor=jnp.asarray(CONVERGED_ERROR**2 * float(np.mean((t / t.mean() - 1) ** 2)),
-                                  dtype),
-                config=StageConfig(n // fk, max(1, round(steps / fk)) if steps else 0, steps, rk,
-                                   bool(bi), max_steps, STALL_STEPS, STALL_RTOL),
-            ))
-        self.optics, self.bounds = optics, bounds
-        self.level = jnp.asarray(level, dtype)
-        self.dtype = dtype
-
-    def flat_loss(self, k) -> float:
-        t = self.stages[k]["target_np"]
-        return float(np.mean((t / t.mean() - 1) ** 2))
-
-    def __call__(self, k, z, mask) -> dict:
-        s = self.stages[k]
-        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(
-            jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"], s["blur"],
-            s["water"], self.optics, self.bounds, self.level, s["floor"], s["solver"],
-            s["config"]))
-        return {"z": np.asarray(z), "status": int(st), "steps": int(ks),
-                "history": np.asarray(hist), "loss": float(loss), "image": np.asarray(img)}
+def _starts(p: _Setup) -> list:
+    """The starts of a fixed drop count, unconstrained: a list of `(M, K)` arrays."""
+    thetas = _init_thetas(p.init, p.target, p.n_drops, p.starts, p.n, p.steps, p.water,
+                          p.optics, p.bounds, p.fit_time, p.rng, p.dtype)
+    return [np.asarray(unconstrain(t, p.bounds, p.steps)) for t in thetas]
 
 
-def _stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarray:
-    t = resample(target, resolution)
-    b = np.asarray(blur_matrix(resolution, sigma, jnp.float32), np.float64)
-    return b @ t @ b.T
+def _auto_count(p: _Setup):
+    """`n_drops="auto"`: ring candidates, best first, kept while each earns its place in the
+    coarse stage. Sets `p.n_drops`; **returns** `([z], count_losses)`."""
+    run, steps = p.run, p.steps
+    found = ring_drops(p.target, None, steps, p.n, coupling=float(np.asarray(p.water.coupling)),
+                       radius=START_RADIUS)[:p.max_drops]
+    m_pad = max(1, found.shape[0])
+    base = _ring_starts(p.target, m_pad, 1, p.n, steps, p.water, p.bounds, p.fit_time, p.rng,
+                        found)[0]
+    z_all = np.asarray(unconstrain(base, p.bounds, steps))
+    losses, z_cur, active, misses, last_miss = [run.flat_loss(0)], z_all.copy(), [], 0, None
+    for j in range(m_pad):
+        trial = active + [j]
+        mask = np.zeros(m_pad)
+        mask[trial] = 1.0
+        out = run(0, z_cur, mask)
+        if p.verbose:
+            print(f"  auto: candidate {j} with {len(active)} drops: coarse loss {out['loss']:.3e}")
+        if out["loss"] <= losses[-1] - p.auto_factor * losses[0]:
+            active, misses, last_miss = trial, 0, None
+            z_cur[trial] = out["z"][trial]
+            losses.append(out["loss"])
+        else:  # a spurious candidate (an echo, an inner ring): try the next ones
+            misses, last_miss = misses + 1, out["loss"]
+            if misses >= AUTO_PATIENCE:
+                break
+    if last_miss is not None:
+        losses.append(last_miss)
+    p.n_drops = len(active)
+    return [z_cur[active]], tuple(float(v) for v in losses)
 
 
 def _caustic_error(image, target) -> float:

@@ -1,6 +1,6 @@
-"""Batches of freeform fits sharded over two host CPU devices (in a subprocess, where
-`XLA_FLAGS=--xla_force_host_platform_device_count=2` can take effect): equal to the unsharded
-run, and each device holds its half of the batch."""
+"""Batches of freeform and droplet fits sharded over two host CPU devices (one subprocess,
+where `XLA_FLAGS=--xla_force_host_platform_device_count=2` can take effect): equal to the
+unsharded runs, and each device holds its half of the batch."""
 
 import json
 import os
@@ -31,7 +31,23 @@ SCRIPT = textwrap.dedent(
     diff_hist = max(float(np.max(np.abs(a.history - b.history))) for a, b in zip(sharded.fits, alone))
     scale = max(float(np.max(np.abs(a.height))) for a in alone)
     x = shard_batch(np.zeros((4, 3)), device_mesh())
-    print(json.dumps({"devices": sharded.devices, "shards": sharded.shards,
+
+    # droplets: 16² (one stage), 3 targets padded to 4 (the padding row is skipped)
+    def pool(theta):
+        return np.asarray(inv.render_drops(np.asarray(theta), 16, 4, None, inv.Optics(), 16))
+    drop_targets = [pool([[0.2, -0.1, 0.3, 0.03, 1.0]]), pool([[-0.3, 0.25, 0.25, -0.02, 2.0]]),
+                    0.5 + rng.uniform(size=(16, 16))]
+    dopts = dict(steps=4, starts=2, max_steps=5)
+    dsharded = inv.fit_drops_batch(drop_targets, 1, **dopts)
+    dalone = [inv.fit_drops(t, 1, **dopts) for t in drop_targets]
+    drops = {"devices": dsharded.devices, "shards": dsharded.shards,
+             "theta": max(float(np.max(np.abs(a.theta - b.theta))) for a, b in zip(dsharded.fits, dalone)),
+             "loss": max(abs(a.loss - b.loss) / b.loss for a, b in zip(dsharded.fits, dalone)),
+             "hist": max(float(np.max(np.abs(a.history - b.history))) for a, b in zip(dsharded.fits, dalone)),
+             "same": [(a.result, a.iterations, a.history.shape) == (b.result, b.iterations, b.history.shape)
+                      for a, b in zip(dsharded.fits, dalone)],
+             "moved": [float(np.max(np.abs(a.history[-1] - a.history[0]))) for a in dsharded.fits]}
+    print(json.dumps({"drops": drops, "devices": sharded.devices, "shards": sharded.shards,
                       "single_shards": single.shards, "diff_single": diff_single,
                       "diff_alone": diff_alone, "diff_hist": diff_hist, "scale": scale,
                       "held": held_rows(x), "count": len(sharded.fits),
@@ -59,3 +75,11 @@ def test_sharded_batch_equals_unsharded_and_is_split():
     assert out["diff_alone"] <= 1e-9 * out["scale"], out
     assert out["diff_hist"] <= 1e-9, out
     assert min(out["ssim"]) > 0.2
+    # droplet fits: the same solves, sharded or one by one (float64; the same program per
+    # problem, so equal to round-off), rows 0-1 on one device and 2-3 (3: padding) on the other
+    drops = out["drops"]
+    assert len(drops["devices"]) == 2
+    assert sorted(map(tuple, drops["shards"])) == [(0, 1), (2, 3)]
+    assert all(drops["same"]), drops
+    assert drops["theta"] <= 1e-9 and drops["hist"] <= 1e-12 and drops["loss"] <= 1e-9, drops
+    assert min(drops["moved"]) > 0  # every target's fit took steps
