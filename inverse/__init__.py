@@ -17,6 +17,7 @@ from .batch import (
     fit_heightfield_batch as fit_heightfield_batch,
 )
 from .freeform import HeightfieldFit as HeightfieldFit, fit_heightfield as fit_heightfield
+from .drop_design import DropDesign as DropDesign, fit_drop_design as fit_drop_design
 from .losses import (
     caustic_error as caustic_error,
     loss as loss,

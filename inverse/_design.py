@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import jaxcaustics as jc
 from jaxcaustics.water import WaterState
 
-from .losses import multiscale_loss
+from ._solve import solve
+from .losses import multiscale_loss, multiscale_residual
 from .model import caustics
 from .smooth import adam_step, smooth_inverse, smooth_solve, uniform_adam_step
 
@@ -86,6 +87,41 @@ def objective(u, target, optics, hyper: Hyper, cfg: Config):
     )
     smooth = jnp.mean(sz**2) + jnp.mean(sx**2)
     return multiscale_loss(img, target, cfg.levels) + hyper.smooth * smooth + hyper.slope_weight * over
+
+
+def residual(u, target, optics, hyper: Hyper, cfg: Config):
+    """`objective` as a residual vector (`sum(r²) = objective`), for least-squares solvers."""
+    h = surface(design(u, hyper, cfg), hyper, cfg)
+    img = caustics(h, optics, cfg.resolution)
+    sz, sx = slopes(h)
+    parts = [multiscale_residual(img, target, cfg.levels)]
+    for s in (sz, sx):
+        parts.append(jnp.sqrt(hyper.smooth / s.size) * s.ravel())
+        over = jax.nn.relu(jnp.abs(s) - hyper.slope_bound).ravel()
+        parts.append(jnp.sqrt(hyper.slope_weight / s.size) * over)
+    return jnp.concatenate(parts)
+
+
+def lm_stage(us, targets, optics, hyper: Hyper, cfg: Config, solver):
+    """A least-squares solve (`solver`, e.g. optimistix Levenberg–Marquardt) of every
+    problem of a batch, at most `cfg.iterations` steps: `us` `(B, N, N)`, `targets`
+    `(B, R, R)`. **Returns:** `(us, losses (B, iterations + 1))`, the loss before and after
+    each step (repeating the last after convergence)."""
+
+    def one(a):
+        u0, t = a
+
+        def fn(u, args):
+            return residual(u, *args, cfg)
+
+        u, _, k, hist = solve(solver, fn, u0, (t, optics, hyper), cfg.iterations)
+        idx = jnp.minimum(jnp.arange(hist.shape[0]), k)
+        return u, hist[idx]
+
+    return jax.lax.map(one, (us, targets))
+
+
+lm_stage_jit = eqx.filter_jit(lm_stage)
 
 
 def _one(state, target, optics, hyper: Hyper, cfg: Config):

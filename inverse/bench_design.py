@@ -8,6 +8,13 @@ and the logo, fewer iterations). Methods (each `fit_heightfield` with its defaul
 - `smooth`: Large Steps' parameterisation and Adam from flat water (`init="flat"`);
 - `transport`: the same from the Poisson transport start (the default of `fit_heightfield`).
 
+Then the physical variants (`physical`), at 64² (`--quick`: 32²) on `camera` and the logo:
+the free heightfield (the default fit), slope-bounded (`slope_bound=SLOPE_BOUND`), the
+initial heights of a water run (`water_steps=WATER_STEPS`), droplets
+(`inverse.fit_drop_design`: `DROPS` drops falling during `WATER_STEPS` updates) and the same
+drops all falling at update 0 (`drops-at-once`) — the last two are surfaces the water makes
+from rest by itself.
+
 Per fit: SSIM and PSNR against the target, wall seconds (the first fit of each method and
 resolution compiles: it is flagged `compiled`; the logo goes first so that the photographs
 time warm), iterations, the largest slope and height the design needs, and the grain
@@ -28,6 +35,51 @@ METHODS = {
     "smooth": dict(method="smooth", init="flat"),
     "transport": dict(method="smooth", init="transport"),
 }
+
+
+SLOPE_BOUND = 0.5
+"""Slope bound of the `slope-bounded` variant (dimensionless; gentle water waves)."""
+
+WATER_STEPS, DROPS = 16, 64
+"""Updates of the water-run and droplet variants; drops of the droplet variant."""
+
+
+def variants(quick: bool) -> dict:
+    """Name → `(fit function name, options)` of the physical variants."""
+    its = 100 if quick else 300
+    return {
+        "free": ("fit_heightfield", dict(iterations=2 * its)),
+        "slope-bounded": ("fit_heightfield", dict(iterations=2 * its, slope_bound=SLOPE_BOUND,
+                                                  slope_weight=100.0)),
+        "water-run": ("fit_heightfield", dict(iterations=2 * its, water_steps=WATER_STEPS)),
+        "droplets": ("fit_drop_design", dict(n_drops=DROPS, steps=WATER_STEPS, iterations=its)),
+        "drops-at-once": ("fit_drop_design", dict(n_drops=DROPS, steps=WATER_STEPS,
+                                                  iterations=its, fit_time=False)),
+    }
+
+
+def physical(resolution: int, names=("logo", "camera"), quick: bool = False, out=None) -> list:
+    """Fit each physical variant to each target at `resolution`; **returns** result rows
+    (SSIM, PSNR, seconds with compile, slope and height needed). Prints a table."""
+    import inverse as inv
+
+    rows = []
+    print(f"physical variants at {resolution}²:")
+    print(f"{'target':<11}{'variant':>15}{'SSIM':>7}{'PSNR':>7}{'s':>8}{'its':>6}{'slope':>7}{'max|h|':>8}")
+    for name, target in targets(resolution, names).items():
+        for variant, (fn, opts) in variants(quick).items():
+            t0 = time.perf_counter()
+            fit = getattr(inv, fn)(target, **opts)
+            seconds = time.perf_counter() - t0
+            row = {"target": name, "resolution": resolution, "variant": variant, "ssim": fit.ssim,
+                   "psnr": fit.psnr, "seconds": seconds, "iterations": fit.iterations,
+                   "max_slope": fit.max_slope, "max_height": fit.max_height,
+                   "compiled": name == names[0], "options": {k: v for k, v in opts.items()}}
+            rows.append(row)
+            print(f"{name:<11}{variant:>15}{fit.ssim:>7.3f}{fit.psnr:>7.2f}{seconds:>8.1f}"
+                  f"{fit.iterations:>6}{fit.max_slope:>7.2f}{fit.max_height:>8.3f}"
+                  f"{'  (compiles)' if row['compiled'] else ''}", flush=True)
+    return rows
 
 
 def targets(resolution: int, names=None) -> dict:
@@ -97,6 +149,8 @@ def main(args) -> int:
                                   fit.stage_ends)
         path = os.path.join(out, "design.json")
         write_json(path, report)  # after each size: a partial run still leaves its rows
+    report["physical"] = physical(32 if quick else 64, quick=quick)
+    write_json(path, report)
     write_figure(os.path.join(out, "design.png"), figure(report["fits"]), dpi=100)
     print(f"wrote {path} and {os.path.join(out, 'design.png')}")
     return 0

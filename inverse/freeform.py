@@ -30,6 +30,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from jaxcaustics._checks import (
     check_bool,
@@ -50,6 +51,16 @@ from .targets import load_target, prepare_target, resample
 from .transport import transport_heights
 
 INITS = ("transport", "flat")
+
+COARSE_SOLVERS = ("adam", "lm")
+"""`coarse_solver`: `"adam"` (every stage by the method's Adam), `"lm"` (stages before the
+last whose grid is at most `LM_MAX_GRID`² heights by optimistix Levenberg–Marquardt)."""
+
+LM_RTOL, LM_ATOL = 1e-4, 1e-8
+"""Tolerances of a Levenberg–Marquardt stage."""
+
+LM_MAX_GRID = 32
+"""Largest height grid a Levenberg–Marquardt stage takes (its Jacobian is `(pixels, N²)`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +134,7 @@ class _Plan:
     optics: Optics
     seed: int
     dtype: object
+    lm_stages: tuple = ()
 
 
 def _per_stage(name, value, count, check):
@@ -152,9 +164,13 @@ def make_plan(
     water=None,
     seed=0,
     dtype=None,
+    coarse_solver="adam",
+    lm_steps=20,
 ) -> _Plan:
     """Check every fit option (before any work) and fill in the method's defaults."""
     method = check_choice("method", method, core.METHODS)
+    coarse_solver = check_choice("coarse_solver", coarse_solver, COARSE_SOLVERS)
+    lm_steps = check_int("lm_steps", lm_steps, minimum=1)
     seed = check_int("seed", seed, minimum=0)
     if height_bound is None:
         height_bound = 0.6 if method == "smooth" else 0.3
@@ -175,6 +191,8 @@ def make_plan(
     r = resolution
     if sizes is None:
         sizes = default_sizes(r) if method == "adam" else (r,)
+        if coarse_solver == "lm" and method == "smooth" and r > LM_MAX_GRID * supersample:
+            sizes = (LM_MAX_GRID // supersample, r)
     else:
         if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__len__"):
             raise TypeError(f"sizes must be a sequence of grid sizes, got {sizes!r}")
@@ -188,6 +206,9 @@ def make_plan(
         raise ValueError(f"iterations must be an integer >= 1 or one per stage ({len(sizes)}), "
                          f"got {iterations!r}")
     its = tuple(check_int("iterations", i, minimum=1) for i in its)
+    lm = tuple(coarse_solver == "lm" and k < len(sizes) - 1 and supersample * s <= LM_MAX_GRID
+               for k, s in enumerate(sizes))
+    its = tuple(lm_steps if m else i for i, m in zip(its, lm))  # an LM stage: its steps
     if learning_rate is None:
         if method == "adam":  # 0.05 on the coarsest grid down to 0.005 on the finest
             learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
@@ -209,7 +230,7 @@ def make_plan(
         init = "flat"
     return _Plan(r, sizes, tuple(supersample * s for s in sizes), its, lrs, method, init, levels,
                  smoothing, smoothness, height_bound, slope_bound, slope_weight, water_steps,
-                 water, optics, seed, dtype or jnp.result_type(float))
+                 water, optics, seed, dtype or jnp.result_type(float), lm)
 
 
 def _hyper(plan: _Plan, lr: float, grid: int) -> core.Hyper:
@@ -292,12 +313,30 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
         u = core.parameter(jnp.asarray(h, dtype), hyper, plan.method)
         z = jnp.zeros_like(u)
         states = tuple(place(x) for x in (u, z, z, jnp.zeros((batch,), dtype)))
-        pieces = _chunks(it)
-        cfg = core.Config(size, pieces[0], plan.method, plan.levels, plan.water_steps)
-        if time_stages:
-            jax.block_until_ready(runner(states, tk, plan.optics, hyper, cfg))
-        t0 = time.perf_counter()
-        stage_losses = []
+        if plan.lm_stages and plan.lm_stages[k]:
+            cfg = core.Config(size, it, plan.method, plan.levels, plan.water_steps)
+            solver = optx.LevenbergMarquardt(rtol=LM_RTOL, atol=LM_ATOL)
+            if time_stages:
+                jax.block_until_ready(core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver))
+            t0 = time.perf_counter()
+            u, losses = core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver)
+            states = (u,) + states[1:]
+            losses = np.asarray(losses, np.float64)
+            done += it
+            if progress is not None:
+                progress({"stage": k, "size": size, "done": done, "total": total_its,
+                          "loss": float(np.mean(losses[:, -1])),
+                          "current": functools.partial(_current, plan, states[0], hyper, size)})
+            stage_losses = [losses]
+            pieces = ()
+        else:
+            pieces = _chunks(it)
+            cfg = core.Config(size, pieces[0], plan.method, plan.levels, plan.water_steps)
+            stage_losses = []
+        if pieces:
+            if time_stages:
+                jax.block_until_ready(runner(states, tk, plan.optics, hyper, cfg))
+            t0 = time.perf_counter()
         for piece in pieces:
             states, losses = runner(states, tk, plan.optics, hyper, cfg)
             losses = np.asarray(losses, np.float64)
@@ -383,6 +422,8 @@ def fit_heightfield(
     verbose: bool = False,
     time_stages: bool = False,
     dtype=None,
+    coarse_solver: str = "adam",
+    lm_steps: int = 20,
 ) -> HeightfieldFit:
     """Fit water heights whose floor caustics reproduce `target` (a photograph, a logo).
 
@@ -417,6 +458,10 @@ def fit_heightfield(
       (`{"stage", "size", "done", "total", "loss", "current"}`, where `current()` renders
       the surface and caustic reached so far, on demand); `verbose` prints each stage.
     - `time_stages`: compile each stage's chunk first and time the warm runs (benchmarks).
+    - `coarse_solver`: `"adam"` (default) or `"lm"`: the stages before the last with at most
+      `LM_MAX_GRID`² heights are solved by optimistix Levenberg–Marquardt (at most
+      `lm_steps` steps, their iterations) on the same objective as a residual; with `"lm"`
+      and no `sizes`, `"smooth"` runs `(32, R)`.
 
     **Returns:** a `HeightfieldFit`.
     """
@@ -431,7 +476,7 @@ def fit_heightfield(
         height_bound=height_bound, smoothness=smoothness, learning_rate=learning_rate,
         method=method, init=init, supersample=supersample, levels=levels, smoothing=smoothing,
         slope_bound=slope_bound, slope_weight=slope_weight, water_steps=water_steps,
-        water=water, seed=seed, dtype=dtype,
+        water=water, seed=seed, dtype=dtype, coarse_solver=coarse_solver, lm_steps=lm_steps,
     )
     out = run(plan, target[None], progress=progress, callback=callback, verbose=verbose,
               time_stages=time_stages)

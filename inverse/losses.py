@@ -114,6 +114,22 @@ def multiscale_loss(image, target, levels: int = 1) -> jnp.ndarray:
     return total
 
 
+def multiscale_residual(image, target, levels: int = 1) -> jnp.ndarray:
+    """The residual vector of `multiscale_loss`: the scales' pixel differences, each scaled
+    by `1/sqrt(pixels)`, concatenated, so that `sum(r²) = multiscale_loss(image, target,
+    levels)` (for least-squares solvers)."""
+    image, target = _same_shape(image, target)
+    image, target = normalise(image), normalise(target)
+    r, parts, f = image.shape[-1], [], 1
+    for _ in range(max(int(levels), 1)):
+        if r % f or r // f < 4:
+            break
+        d = (pool(image, f) - pool(target, f)).ravel()
+        parts.append(d / jnp.sqrt(jnp.asarray(d.size, d.dtype)))
+        f *= 2
+    return jnp.concatenate(parts)
+
+
 def flat_grain(image, target, *, window: int = 5, flat: float = 0.02) -> float:
     """Grain of a fitted caustic where the target is flat: the RMS of `image − mean3×3(image)`
     (both normalised to mean 1) over the pixels whose `window × window` neighbourhood of the

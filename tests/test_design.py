@@ -137,6 +137,22 @@ def test_water_run_fit_is_a_surface_the_water_makes():
     assert fit.history[-1] < 0.9 * fit.history[0]
 
 
+def test_levenberg_marquardt_coarse_stage_lowers_the_loss():
+    t = _photo(16)
+    fit = inv.fit_heightfield(t, sizes=(8, 16), iterations=(99, 10), coarse_solver="lm", lm_steps=4)
+    end = fit.stage_ends[0]
+    assert end == 4 and fit.iterations == 14  # lm_steps + 1 losses, then Adam's
+    assert fit.history[end] < 0.9 * fit.history[0], fit.history[:end + 1]
+    assert np.all(np.diff(fit.history[:end + 1]) <= 1e-12)  # LM accepts only descent
+    r = np.asarray(core.residual(jnp.asarray(0.01 * np.ones((8, 8))), jnp.asarray(t[::2, ::2]), inv.Optics(),
+                                 core.Hyper(*(jnp.asarray(x) for x in (0.1, 1e-3, 0.3, 2.0, 0.5, 10.0))),
+                                 core.Config(8, 1, "smooth", 2, 0)))
+    f = float(core.objective(jnp.asarray(0.01 * np.ones((8, 8))), jnp.asarray(t[::2, ::2]), inv.Optics(),
+                             core.Hyper(*(jnp.asarray(x) for x in (0.1, 1e-3, 0.3, 2.0, 0.5, 10.0))),
+                             core.Config(8, 1, "smooth", 2, 0)))
+    assert float(np.sum(r * r)) == pytest.approx(f, rel=1e-10)  # the residual is the objective's
+
+
 def test_multiscale_loss_levels():
     a = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.5, (16, 16)))
     b = jnp.ones((16, 16))
@@ -176,6 +192,8 @@ def test_bad_targets_give_clear_errors(target, match):
         (dict(smoothing=-1.0), "smoothing must be >= 0"),
         (dict(levels=0), "levels must be an integer >= 1"),
         (dict(progress="tqdm"), "progress must be callable"),
+        (dict(coarse_solver="newton"), "coarse_solver must be one of"),
+        (dict(lm_steps=0), "lm_steps must be an integer >= 1"),
     ],
 )
 def test_bad_options_give_clear_errors(kwargs, match):
@@ -211,3 +229,34 @@ def test_flat_regions_of_a_logo_fit_are_free_of_grain():
     g_adam, g_smooth = flat_grain(adam.image, t), flat_grain(smooth.image, t)
     assert np.isfinite(g_adam) and g_smooth < 0.5 * g_adam, (g_smooth, g_adam)
     assert flat_grain(t, t) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_droplet_design_is_a_run_of_the_simulator_and_improves():
+    t = _photo(16)
+    fit = inv.fit_drop_design(t, 9, steps=4, iterations=40, learning_rate=0.05)
+    assert fit.theta.shape == (9, 5) and fit.height.shape == (16, 16)
+    # the surface is the simulator's own run from rest with the fitted drops
+    run = np.asarray(inv.drop_heights(fit.theta, 16, 4))
+    np.testing.assert_allclose(fit.height, run, rtol=1e-9, atol=1e-12)
+    lo, hi = inv.drop_design.DESIGN_BOUNDS["strength"]
+    assert np.all((fit.theta[:, 3] > lo) & (fit.theta[:, 3] < hi))
+    assert np.all((fit.theta[:, 4] >= 0) & (fit.theta[:, 4] <= 3))
+    assert fit.history[-1] < 0.8 * fit.history[0], fit.history[[0, -1]]
+    assert fit.ssim > fit.start_ssim
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 0), "n_drops must be an integer >= 1"),
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 4, steps=0), "steps must be an integer >= 1"),
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 4, init=np.zeros((3, 5))), r"init must be .*\(4, 5\)"),
+        (lambda: inv.fit_drop_design(np.zeros((16, 16)), 4), "positive mean"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16))], "auto", steps=3), "not 'auto'"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16)), np.zeros((16, 16))], 1, steps=3), r"targets\[1\]"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16))], 1, steps=3, colour=1), "unknown options"),
+    ],
+)
+def test_droplet_design_and_drop_batch_bad_inputs(call, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        call()
