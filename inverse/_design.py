@@ -159,3 +159,7 @@ def render(h0, optics, hyper: Hyper, cfg: Config):
 
 
 render_jit = eqx.filter_jit(render)
+design_jit = eqx.filter_jit(design)
+parameter_jit = eqx.filter_jit(parameter)
+"""`design` and `parameter` compiled: one program each instead of a dozen eager operations
+(each compiled on its own; the cold first run of a fit is compile-bound)."""

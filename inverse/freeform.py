@@ -46,7 +46,7 @@ from jaxcaustics.water import _check_params
 
 from . import _design as core
 from .config import Optics
-from .losses import loss as image_loss, ssim_psnr
+from .losses import ssim_psnr
 from .targets import load_target, prepare_target, resample
 from .transport import transport_heights
 
@@ -237,9 +237,10 @@ def _hyper(plan: _Plan, lr: float, grid: int) -> core.Hyper:
     d = plan.dtype
     # λ = (ℓ / dx)²: the same smoothing length ℓ (world units) on every grid
     lam = (plan.smoothing * grid / 2.0) ** 2
-    return core.Hyper(jnp.asarray(lr, d), jnp.asarray(plan.smoothness, d),
-                      jnp.asarray(plan.height_bound, d), jnp.asarray(lam, d),
-                      jnp.asarray(plan.slope_bound, d), jnp.asarray(plan.slope_weight, d),
+    # numpy scalars: no eager conversion compiled per leaf; jit takes them as arrays
+    return core.Hyper(np.asarray(lr, d), np.asarray(plan.smoothness, d),
+                      np.asarray(plan.height_bound, d), np.asarray(lam, d),
+                      np.asarray(plan.slope_bound, d), np.asarray(plan.slope_weight, d),
                       plan.water)
 
 
@@ -285,7 +286,7 @@ def _chunks(iterations: int, most: int = 50) -> tuple:
 def _current(plan: _Plan, u, hyper, size: int):
     """`(surface (N, N), caustic (size, size))` of batch entry 0 at parameters `u` `(B, N, N)`."""
     cfg = core.Config(size, 1, plan.method, plan.levels, plan.water_steps)
-    h0 = core.design(u[0], hyper, cfg)
+    h0 = core.design_jit(u[0], hyper, cfg)
     s, img = core.render_jit(h0, plan.optics, hyper, cfg)
     return np.asarray(s, np.float64), np.asarray(img, np.float64)
 
@@ -309,10 +310,10 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
     for k, (size, n, it, lr) in enumerate(zip(plan.sizes, plan.grids, plan.iterations, plan.learning_rates)):
         h = _resize(h, n)
         hyper = _hyper(plan, lr, n)
-        tk = place(jnp.asarray(np.stack([resample(t, size) for t in targets]), dtype))
-        u = core.parameter(jnp.asarray(h, dtype), hyper, plan.method)
-        z = jnp.zeros_like(u)
-        states = tuple(place(x) for x in (u, z, z, jnp.zeros((batch,), dtype)))
+        tk = place(np.stack([resample(t, size) for t in targets]).astype(dtype))
+        u = core.parameter_jit(np.asarray(h, dtype), hyper, plan.method)
+        z = np.zeros(u.shape, dtype)
+        states = tuple(place(x) for x in (u, z, z, np.zeros((batch,), dtype)))
         if plan.lm_stages and plan.lm_stages[k]:
             cfg = core.Config(size, it, plan.method, plan.levels, plan.water_steps)
             solver = optx.LevenbergMarquardt(rtol=LM_RTOL, atol=LM_ATOL)
@@ -351,7 +352,7 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
         losses = np.concatenate(stage_losses, axis=1)
         histories.append(losses)
         ends.append(sum(x.shape[1] for x in histories) - 1)
-        h = np.asarray(core.design(jnp.asarray(states[0]), hyper, cfg), np.float64)
+        h = np.asarray(core.design_jit(states[0], hyper, cfg), np.float64)
         info = {"stage": k, "size": size, "grid": n, "iterations": int(it),
                 "loss": float(np.mean(losses[:, -1])), "seconds": seconds,
                 "seconds_per_iteration": seconds / it}
@@ -376,7 +377,9 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
 def result(plan: _Plan, out: dict, index: int, target: np.ndarray, started: float) -> HeightfieldFit:
     """The `HeightfieldFit` of batch entry `index` of `run`'s output."""
     image, height = out["image"][index], out["height"][index]
-    final = float(image_loss(jnp.asarray(image), jnp.asarray(target)))
+    a = image / (image.mean() if image.mean() > 0 else 1.0)
+    b = target / (target.mean() if target.mean() > 0 else 1.0)
+    final = float(np.mean((a - b) ** 2))  # `losses.loss` in numpy (no eager compiles)
     ssim, psnr = ssim_psnr(image / max(image.mean(), 1e-12), target)
     init = plan.init if isinstance(plan.init, str) else "given"
     return HeightfieldFit(
