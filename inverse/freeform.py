@@ -30,6 +30,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from jaxcaustics._checks import (
     check_bool,
@@ -45,11 +46,21 @@ from jaxcaustics.water import _check_params
 
 from . import _design as core
 from .config import Optics
-from .losses import loss as image_loss, ssim_psnr
+from .losses import ssim_psnr
 from .targets import load_target, prepare_target, resample
 from .transport import transport_heights
 
 INITS = ("transport", "flat")
+
+COARSE_SOLVERS = ("adam", "lm")
+"""`coarse_solver`: `"adam"` (every stage by the method's Adam), `"lm"` (stages before the
+last whose grid is at most `LM_MAX_GRID`² heights by optimistix Levenberg–Marquardt)."""
+
+LM_RTOL, LM_ATOL = 1e-4, 1e-8
+"""Tolerances of a Levenberg–Marquardt stage."""
+
+LM_MAX_GRID = 32
+"""Largest height grid a Levenberg–Marquardt stage takes (its Jacobian is `(pixels, N²)`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +134,7 @@ class _Plan:
     optics: Optics
     seed: int
     dtype: object
+    lm_stages: tuple = ()
 
 
 def _per_stage(name, value, count, check):
@@ -152,9 +164,13 @@ def make_plan(
     water=None,
     seed=0,
     dtype=None,
+    coarse_solver="adam",
+    lm_steps=20,
 ) -> _Plan:
     """Check every fit option (before any work) and fill in the method's defaults."""
     method = check_choice("method", method, core.METHODS)
+    coarse_solver = check_choice("coarse_solver", coarse_solver, COARSE_SOLVERS)
+    lm_steps = check_int("lm_steps", lm_steps, minimum=1)
     seed = check_int("seed", seed, minimum=0)
     if height_bound is None:
         height_bound = 0.6 if method == "smooth" else 0.3
@@ -175,6 +191,8 @@ def make_plan(
     r = resolution
     if sizes is None:
         sizes = default_sizes(r) if method == "adam" else (r,)
+        if coarse_solver == "lm" and method == "smooth" and r > LM_MAX_GRID * supersample:
+            sizes = (LM_MAX_GRID // supersample, r)
     else:
         if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__len__"):
             raise TypeError(f"sizes must be a sequence of grid sizes, got {sizes!r}")
@@ -188,6 +206,9 @@ def make_plan(
         raise ValueError(f"iterations must be an integer >= 1 or one per stage ({len(sizes)}), "
                          f"got {iterations!r}")
     its = tuple(check_int("iterations", i, minimum=1) for i in its)
+    lm = tuple(coarse_solver == "lm" and k < len(sizes) - 1 and supersample * s <= LM_MAX_GRID
+               for k, s in enumerate(sizes))
+    its = tuple(lm_steps if m else i for i, m in zip(its, lm))  # an LM stage: its steps
     if learning_rate is None:
         if method == "adam":  # 0.05 on the coarsest grid down to 0.005 on the finest
             learning_rate = tuple(0.05 * 0.1 ** (k / max(len(sizes) - 1, 1)) for k in range(len(sizes)))
@@ -209,16 +230,17 @@ def make_plan(
         init = "flat"
     return _Plan(r, sizes, tuple(supersample * s for s in sizes), its, lrs, method, init, levels,
                  smoothing, smoothness, height_bound, slope_bound, slope_weight, water_steps,
-                 water, optics, seed, dtype or jnp.result_type(float))
+                 water, optics, seed, dtype or jnp.result_type(float), lm)
 
 
 def _hyper(plan: _Plan, lr: float, grid: int) -> core.Hyper:
     d = plan.dtype
     # λ = (ℓ / dx)²: the same smoothing length ℓ (world units) on every grid
     lam = (plan.smoothing * grid / 2.0) ** 2
-    return core.Hyper(jnp.asarray(lr, d), jnp.asarray(plan.smoothness, d),
-                      jnp.asarray(plan.height_bound, d), jnp.asarray(lam, d),
-                      jnp.asarray(plan.slope_bound, d), jnp.asarray(plan.slope_weight, d),
+    # numpy scalars: no eager conversion compiled per leaf; jit takes them as arrays
+    return core.Hyper(np.asarray(lr, d), np.asarray(plan.smoothness, d),
+                      np.asarray(plan.height_bound, d), np.asarray(lam, d),
+                      np.asarray(plan.slope_bound, d), np.asarray(plan.slope_weight, d),
                       plan.water)
 
 
@@ -264,7 +286,7 @@ def _chunks(iterations: int, most: int = 50) -> tuple:
 def _current(plan: _Plan, u, hyper, size: int):
     """`(surface (N, N), caustic (size, size))` of batch entry 0 at parameters `u` `(B, N, N)`."""
     cfg = core.Config(size, 1, plan.method, plan.levels, plan.water_steps)
-    h0 = core.design(u[0], hyper, cfg)
+    h0 = core.design_jit(u[0], hyper, cfg)
     s, img = core.render_jit(h0, plan.optics, hyper, cfg)
     return np.asarray(s, np.float64), np.asarray(img, np.float64)
 
@@ -288,16 +310,34 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
     for k, (size, n, it, lr) in enumerate(zip(plan.sizes, plan.grids, plan.iterations, plan.learning_rates)):
         h = _resize(h, n)
         hyper = _hyper(plan, lr, n)
-        tk = place(jnp.asarray(np.stack([resample(t, size) for t in targets]), dtype))
-        u = core.parameter(jnp.asarray(h, dtype), hyper, plan.method)
-        z = jnp.zeros_like(u)
-        states = tuple(place(x) for x in (u, z, z, jnp.zeros((batch,), dtype)))
-        pieces = _chunks(it)
-        cfg = core.Config(size, pieces[0], plan.method, plan.levels, plan.water_steps)
-        if time_stages:
-            jax.block_until_ready(runner(states, tk, plan.optics, hyper, cfg))
-        t0 = time.perf_counter()
-        stage_losses = []
+        tk = place(np.stack([resample(t, size) for t in targets]).astype(dtype))
+        u = core.parameter_jit(np.asarray(h, dtype), hyper, plan.method)
+        z = np.zeros(u.shape, dtype)
+        states = tuple(place(x) for x in (u, z, z, np.zeros((batch,), dtype)))
+        if plan.lm_stages and plan.lm_stages[k]:
+            cfg = core.Config(size, it, plan.method, plan.levels, plan.water_steps)
+            solver = optx.LevenbergMarquardt(rtol=LM_RTOL, atol=LM_ATOL)
+            if time_stages:
+                jax.block_until_ready(core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver))
+            t0 = time.perf_counter()
+            u, losses = core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver)
+            states = (u,) + states[1:]
+            losses = np.asarray(losses, np.float64)
+            done += it
+            if progress is not None:
+                progress({"stage": k, "size": size, "done": done, "total": total_its,
+                          "loss": float(np.mean(losses[:, -1])),
+                          "current": functools.partial(_current, plan, states[0], hyper, size)})
+            stage_losses = [losses]
+            pieces = ()
+        else:
+            pieces = _chunks(it)
+            cfg = core.Config(size, pieces[0], plan.method, plan.levels, plan.water_steps)
+            stage_losses = []
+        if pieces:
+            if time_stages:
+                jax.block_until_ready(runner(states, tk, plan.optics, hyper, cfg))
+            t0 = time.perf_counter()
         for piece in pieces:
             states, losses = runner(states, tk, plan.optics, hyper, cfg)
             losses = np.asarray(losses, np.float64)
@@ -312,7 +352,7 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
         losses = np.concatenate(stage_losses, axis=1)
         histories.append(losses)
         ends.append(sum(x.shape[1] for x in histories) - 1)
-        h = np.asarray(core.design(jnp.asarray(states[0]), hyper, cfg), np.float64)
+        h = np.asarray(core.design_jit(states[0], hyper, cfg), np.float64)
         info = {"stage": k, "size": size, "grid": n, "iterations": int(it),
                 "loss": float(np.mean(losses[:, -1])), "seconds": seconds,
                 "seconds_per_iteration": seconds / it}
@@ -337,7 +377,9 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
 def result(plan: _Plan, out: dict, index: int, target: np.ndarray, started: float) -> HeightfieldFit:
     """The `HeightfieldFit` of batch entry `index` of `run`'s output."""
     image, height = out["image"][index], out["height"][index]
-    final = float(image_loss(jnp.asarray(image), jnp.asarray(target)))
+    a = image / (image.mean() if image.mean() > 0 else 1.0)
+    b = target / (target.mean() if target.mean() > 0 else 1.0)
+    final = float(np.mean((a - b) ** 2))  # `losses.loss` in numpy (no eager compiles)
     ssim, psnr = ssim_psnr(image / max(image.mean(), 1e-12), target)
     init = plan.init if isinstance(plan.init, str) else "given"
     return HeightfieldFit(
@@ -383,6 +425,8 @@ def fit_heightfield(
     verbose: bool = False,
     time_stages: bool = False,
     dtype=None,
+    coarse_solver: str = "adam",
+    lm_steps: int = 20,
 ) -> HeightfieldFit:
     """Fit water heights whose floor caustics reproduce `target` (a photograph, a logo).
 
@@ -417,6 +461,10 @@ def fit_heightfield(
       (`{"stage", "size", "done", "total", "loss", "current"}`, where `current()` renders
       the surface and caustic reached so far, on demand); `verbose` prints each stage.
     - `time_stages`: compile each stage's chunk first and time the warm runs (benchmarks).
+    - `coarse_solver`: `"adam"` (default) or `"lm"`: the stages before the last with at most
+      `LM_MAX_GRID`² heights are solved by optimistix Levenberg–Marquardt (at most
+      `lm_steps` steps, their iterations) on the same objective as a residual; with `"lm"`
+      and no `sizes`, `"smooth"` runs `(32, R)`.
 
     **Returns:** a `HeightfieldFit`.
     """
@@ -431,7 +479,7 @@ def fit_heightfield(
         height_bound=height_bound, smoothness=smoothness, learning_rate=learning_rate,
         method=method, init=init, supersample=supersample, levels=levels, smoothing=smoothing,
         slope_bound=slope_bound, slope_weight=slope_weight, water_steps=water_steps,
-        water=water, seed=seed, dtype=dtype,
+        water=water, seed=seed, dtype=dtype, coarse_solver=coarse_solver, lm_steps=lm_steps,
     )
     out = run(plan, target[None], progress=progress, callback=callback, verbose=verbose,
               time_stages=time_stages)

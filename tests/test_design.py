@@ -137,6 +137,26 @@ def test_water_run_fit_is_a_surface_the_water_makes():
     assert fit.history[-1] < 0.9 * fit.history[0]
 
 
+def test_levenberg_marquardt_coarse_stage_lowers_the_loss():
+    import optimistix as optx
+    from inverse.freeform import make_plan
+
+    plan = make_plan(128, coarse_solver="lm", lm_steps=7)
+    assert plan.sizes == (32, 128) and plan.lm_stages == (True, False) and plan.iterations == (7, 1000)
+    t = jnp.asarray(_photo(16)[None, ::2, ::2] * 1.0)
+    hyper = core.Hyper(*(jnp.asarray(x) for x in (0.1, 1e-3, 0.3, 2.0, 0.5, 10.0)))
+    cfg = core.Config(8, 4, "smooth", 2, 0)
+    u0 = jnp.asarray(0.02 * np.random.default_rng(4).standard_normal((1, 8, 8)))
+    # the residual is the objective's
+    r = core.residual(u0[0], t[0], inv.Optics(), hyper, cfg)
+    assert float(jnp.sum(r * r)) == pytest.approx(float(core.objective(u0[0], t[0], inv.Optics(), hyper, cfg)), rel=1e-10)
+    u, losses = core.lm_stage_jit(u0, t, inv.Optics(), hyper, cfg, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-10))
+    losses = np.asarray(losses[0])
+    assert u.shape == (1, 8, 8) and losses.shape == (5,)
+    assert losses[-1] < 0.9 * losses[0], losses
+    assert np.all(np.diff(losses) <= 1e-12)  # LM accepts only descent
+
+
 def test_multiscale_loss_levels():
     a = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.5, (16, 16)))
     b = jnp.ones((16, 16))
@@ -176,6 +196,8 @@ def test_bad_targets_give_clear_errors(target, match):
         (dict(smoothing=-1.0), "smoothing must be >= 0"),
         (dict(levels=0), "levels must be an integer >= 1"),
         (dict(progress="tqdm"), "progress must be callable"),
+        (dict(coarse_solver="newton"), "coarse_solver must be one of"),
+        (dict(lm_steps=0), "lm_steps must be an integer >= 1"),
     ],
 )
 def test_bad_options_give_clear_errors(kwargs, match):
@@ -211,3 +233,34 @@ def test_flat_regions_of_a_logo_fit_are_free_of_grain():
     g_adam, g_smooth = flat_grain(adam.image, t), flat_grain(smooth.image, t)
     assert np.isfinite(g_adam) and g_smooth < 0.5 * g_adam, (g_smooth, g_adam)
     assert flat_grain(t, t) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_droplet_design_is_a_run_of_the_simulator_and_improves():
+    t = _photo(16)
+    fit = inv.fit_drop_design(t, 9, steps=4, iterations=40, learning_rate=0.05)
+    assert fit.theta.shape == (9, 5) and fit.height.shape == (16, 16)
+    # the surface is the simulator's own run from rest with the fitted drops
+    run = np.asarray(inv.drop_heights(fit.theta, 16, 4))
+    np.testing.assert_allclose(fit.height, run, rtol=1e-9, atol=1e-12)
+    lo, hi = inv.drop_design.DESIGN_BOUNDS["strength"]
+    assert np.all((fit.theta[:, 3] > lo) & (fit.theta[:, 3] < hi))
+    assert np.all((fit.theta[:, 4] >= 0) & (fit.theta[:, 4] <= 3))
+    assert fit.history[-1] < 0.9 * fit.history[0], fit.history[[0, -1]]
+    assert fit.ssim > fit.start_ssim
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 0), "n_drops must be an integer >= 1"),
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 4, steps=0), "steps must be an integer >= 1"),
+        (lambda: inv.fit_drop_design(np.ones((16, 16)), 4, init=np.zeros((3, 5))), r"init must be .*\(4, 5\)"),
+        (lambda: inv.fit_drop_design(np.zeros((16, 16)), 4), "positive mean"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16))], "auto", steps=3), "not 'auto'"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16)), np.zeros((16, 16))], 1, steps=3), r"targets\[1\]"),
+        (lambda: inv.fit_drops_batch([np.ones((16, 16))], 1, steps=3, colour=1), "unknown options"),
+    ],
+)
+def test_droplet_design_and_drop_batch_bad_inputs(call, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        call()
