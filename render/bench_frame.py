@@ -56,7 +56,7 @@ def main(args) -> int:
     from jaxcaustics.image import write_image
     from jaxcaustics.scene import default_scene
 
-    from . import frame, heightfield
+    from . import frame, heightfield, static
     from .output import display_image
 
     quick = bool(args.quick)
@@ -90,11 +90,11 @@ def main(args) -> int:
     row("caustic maps (3 channels)", *_timed(lambda: r.light_maps(h, plan), repeats))
     maps = r.light_maps(h, plan)
     maps_shape = (int(scene.n_receivers), r.resolution)
-    static = lambda: frame.static_pass(cam, scene, r.mesh, r.above, r._frame, maps_shape, view="above",
+    static_run = lambda: static.static_pass(cam, scene, r.mesh, r.above, r._frame, maps_shape, view="above",
                                        reflection=plan.reflection, budgets=r._budgets, water=n)
-    row("static: G-buffers, lighting terms, reflection (per camera)", *_timed(static, repeats))
+    row("static: G-buffers, lighting terms, reflection (per camera)", *_timed(static_run, repeats))
     st = r.static(plan, n)  # with the water's rays compacted to the pixels that can see water
-    light = jax.jit(frame.light_scene)
+    light = jax.jit(static.light_scene)
     row("scene lighting (light maps × fixed terms)", *_timed(lambda: light(st.light, maps, r._t_flat), repeats))
     cast = jax.jit(heightfield.intersect)
     row("water ray-cast (heightfield hits)", *_timed(lambda: cast(h, st.rays.origin, st.rays.direction), repeats))

@@ -14,8 +14,8 @@ from helpers import check_grads64
 
 import jaxcaustics as jc
 import render
-from jaxcaustics.scene import Scene, default_scene, tile_texture
-from render import frame, output
+from jaxcaustics.scene import Scene, tile_texture
+from render import output, static
 from render.frame import Renderer, default_camera, render_frame
 
 SIZE = 32  # image side (pixels)
@@ -136,13 +136,13 @@ def test_view_from_below_has_snells_window_and_total_internal_reflection(bare):
 def test_shading_gradients_against_finite_differences(pool):
     # The shading path (lighting, materials, light maps) is smooth: finite differences agree.
     scene = pool.scene
-    g, _ = frame.gbuffer(pool.camera, pool.mesh, scene)
+    g, _ = static.gbuffer(pool.camera, pool.mesh, scene)
     light = jc.scene.light_frame(scene.light_dir, 1.333)
     maps = jnp.ones((scene.n_receivers, R, R)) * 1.1
 
     def f(albedo, maps):
-        g2 = frame.GBuffer(g.point, g.normal, g.receiver, albedo, g.specular, g.shininess, g.depth)
-        return frame.shade_scene(g2, pool.camera, scene, light, maps, 0.98)[8:24:4, 8:24:4]
+        g2 = static.GBuffer(g.point, g.normal, g.receiver, albedo, g.specular, g.shininess, g.depth)
+        return static.shade_scene(g2, pool.camera, scene, light, maps, 0.98)[8:24:4, 8:24:4]
 
     check_grads64(jax.jit(f), (g.albedo, maps))
 
