@@ -45,9 +45,11 @@ def test_no_subcommand_is_an_error():
     assert "command" in r.stderr
 
 
-def _reference(size, steps):
+def _reference(size, steps, run_steps=None):
+    """The default pool after `steps` updates of a `run_steps`-update run (default `steps`):
+    the default drops' fall steps depend on the run's length."""
     params = jc.WaterParams()
-    drops = default_drops(3, None, steps)
+    drops = default_drops(3, None, steps if run_steps is None else run_steps)
     return jc.simulate(jc.rest_state(size), params, steps, drops=drops)
 
 
@@ -79,7 +81,7 @@ def test_simulate_save_every_writes_frames(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["h.exr", "h_0001.exr", "h_0002.exr"]
     for i, steps in ((1, 2), (2, 4)):
         frame = jc.read_image(tmp_path / f"h_{i:04d}.exr")
-        np.testing.assert_allclose(frame, np.asarray(_reference(16, steps).height), **F32)
+        np.testing.assert_allclose(frame, np.asarray(_reference(16, steps, run_steps=5).height), **F32)
     np.testing.assert_allclose(jc.read_image(out), np.asarray(_reference(16, 5).height), **F32)
 
 

@@ -46,6 +46,7 @@ async def _page(port: int, until: float, warm: float, seed: int) -> dict:
     return {"ages": ages, "frames": count}
 
 
+@pytest.mark.alone
 def test_four_pages_get_fresh_frames_and_memory_stays_flat():
     renderer = TopDownRenderer(128)
     renderer.warm_up(48)  # compiled before the clock starts (another test process may be compiling)
