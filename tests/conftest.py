@@ -26,18 +26,18 @@ def pytest_configure(config):
         "markers", "alone: a wall-clock bound; runs while the other workers run no test")
 
 
-@pytest.fixture(autouse=True)
-def _alone_when_marked(request, tmp_path_factory):
-    """Every test holds a shared lock on a file all workers see; an `alone` test takes it
-    exclusively, so it starts once the other worker's current test has ended and the other
-    worker waits until it is done (a load test's frame ages measure the viewer, not a
-    neighbour compiling on the same 2 cores)."""
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Every test, with its fixtures' set-up and teardown, holds a shared lock on a file all
+    workers see; an `alone` test takes it exclusively, so it starts once the other worker's
+    current test has ended and the other worker waits until it is done (a load test's frame
+    ages measure the viewer, not a neighbour compiling on the same 2 cores)."""
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         yield
         return
-    lock = tmp_path_factory.getbasetemp().parent / "alone.lock"
+    lock = item.config._tmp_path_factory.getbasetemp().parent / "alone.lock"
     with open(lock, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX if request.node.get_closest_marker("alone") else fcntl.LOCK_SH)
+        fcntl.flock(f, fcntl.LOCK_EX if item.get_closest_marker("alone") else fcntl.LOCK_SH)
         try:
             yield
         finally:
