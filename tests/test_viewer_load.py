@@ -50,6 +50,17 @@ async def _page(port: int, until: float, warm: float, seed: int) -> dict:
 def test_four_pages_get_fresh_frames_and_memory_stays_flat():
     renderer = TopDownRenderer(128)
     renderer.warm_up(48)  # compiled before the clock starts (another test process may be compiling)
+    # This worker holds what every earlier test left (GBs of JAX caches): a full collection of
+    # it pauses every thread for a second or more (a viewer process has none of it). Freeze it.
+    gc.collect()
+    gc.freeze()
+    try:
+        _serve_and_measure(renderer)
+    finally:
+        gc.unfreeze()
+
+
+def _serve_and_measure(renderer):
     viewer = Viewer(renderer, Pool(48), port=0)
     with ServerThread(viewer) as server:
         async def go():
