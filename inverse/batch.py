@@ -1,11 +1,16 @@
 """Batches of fits sharded over devices: a `Mesh` over `jax.devices()`, the batch axis split
-with `NamedSharding(mesh, P("batch"))`, each device running its own shard with `jax.shard_map`
-— of the same chunk of descent steps `fit_heightfield` runs (`fit_heightfield_batch`), or of
-the same stage solve `fit_drops` runs, one problem after another (`fit_drops_batch`).
+with `NamedSharding(mesh, P("batch"))`; each device runs its own rows — of the same chunk of
+descent steps `fit_heightfield` runs (`jax.shard_map`, `fit_heightfield_batch`), or of the
+same least-squares stage solves `fit_drops` (and `fit_heightfield(coarse_solver="lm")`) run,
+one problem after another (`per_device`, `fit_drops_batch`).
 
 The same code runs on several host CPU devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=K`), on GPUs, or across hosts after
-`jax.distributed.initialize()` (`jax.devices()` then lists every host's devices).
+(`XLA_FLAGS=--xla_force_host_platform_device_count=K`), on GPUs, or across processes and
+hosts after `jax.distributed.initialize()` (`jax.devices()` then lists every process's
+devices; each process runs its own devices' rows and every process receives every result,
+`to_host`; on CPUs, collectives need `jax.config.update("jax_cpu_collectives_implementation",
+"gloo")` before the initialisation). Every process must call the batch function with the same
+targets and options.
 """
 
 from __future__ import annotations
@@ -115,8 +120,12 @@ def fit_heightfield_batch(targets, *, resolution: int | None = None, devices=Non
     def runner(states, tk, optics, hyper, cfg):
         return _sharded_chunk(states, tk, optics, hyper, cfg, mesh)
 
-    out = run(plan, stack, runner=runner, place=lambda x: shard_batch(x, mesh),
-              progress=progress, verbose=verbose)
+    def lm_runner(us, tk, optics, hyper, cfg, solver):
+        return per_device(_lm_rows, (us, tk), (optics, hyper), cfg, solver)
+
+    out = run(plan, stack, runner=runner, lm_runner=lm_runner,
+              place=lambda x: shard_batch(x, mesh), fetch=to_host, progress=progress,
+              verbose=verbose)
     held = held_rows(out["parameters"])
     shards = tuple(held.get(str(d), ()) for d in mesh.devices.flat)
     fits = [result(plan, out, k, prepared[k], started) for k in range(count)]
@@ -156,29 +165,48 @@ def _local_stage(rows, shared, solver, config):
     return jax.lax.map(one, rows)
 
 
-def _sharded_stage(rows, shared, solver, config, mesh):
-    """Stage solves of a batch sharded over `mesh`: each device runs `_local_stage` on the
-    rows it holds (dispatched to every device before any result is awaited, so the devices
-    work at once); **returns** the outputs as arrays sharded like `rows`.
+def per_device(fn, sharded, shared, *static):
+    """`fn(local, shared, *static)` on every device this process holds, each with its own
+    rows of `sharded` (a pytree of arrays split along the batch axis by `shard_batch`) and
+    its copy of `shared` (a pytree of arrays); every device's work is dispatched before any
+    result is awaited, so the devices work at once. **Returns:** `fn`'s outputs as global
+    arrays split like `sharded` (each device's rows on that device).
 
     (Not `shard_map`: lineax's linear solves inside it compare operator structures that carry
     the manual mesh with vector structures that do not, and refuse — patrick-kidger/lineax
     issue 185. A `vmap` over the devices' rows under `jit` partitions correctly but ran 3×
     slower than a loop over the targets.)"""
-    sharding = NamedSharding(mesh, P(AXIS))
-    local = [jax.tree.map(lambda x: x.addressable_shards[k].data, rows)
-             for k in range(len(rows[0].addressable_shards))]
-    devices = [s.device for s in rows[0].addressable_shards]
-    outs = [_local_stage(r, jax.device_put(shared, dev), solver, config)
-            for r, dev in zip(local, devices)]
-    leaves = [jax.tree.leaves(o) for o in outs]
+    lead = jax.tree.leaves(sharded)[0]
+    count = len(lead.addressable_shards)
+    outs = []
+    for k in range(count):
+        local = jax.tree.map(lambda x: x.addressable_shards[k].data, sharded)
+        device = lead.addressable_shards[k].device
+        outs.append(fn(local, jax.device_put(shared, device), *static))
     treedef = jax.tree.structure(outs[0])
+    leaves = [jax.tree.leaves(o) for o in outs]
     glob = []
-    for k in range(len(leaves[0])):
-        parts = [lv[k] for lv in leaves]
-        shape = (rows[0].shape[0],) + parts[0].shape[1:]
-        glob.append(jax.make_array_from_single_device_arrays(shape, sharding, parts))
+    for j in range(len(leaves[0])):
+        parts = [lv[j] for lv in leaves]
+        shape = (lead.shape[0],) + parts[0].shape[1:]
+        glob.append(jax.make_array_from_single_device_arrays(shape, lead.sharding, parts))
     return jax.tree.unflatten(treedef, glob)
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly sharded) array as one numpy array on this host: across hosts (after
+    `jax.distributed.initialize()`) every process receives every row."""
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def _lm_rows(rows, shared, cfg, solver):
+    us, targets = rows
+    optics, hyper = shared
+    return core.lm_stage_jit(us, targets, optics, hyper, cfg, solver)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,14 +282,14 @@ def fit_drops_batch(targets, n_drops, *, steps: int, devices=None, **options) ->
                 np.stack([problems[b].run.stages[k]["target_np"] for b in pad]),
                 np.stack([float(problems[b].run.level) for b in pad]),
                 np.stack([float(problems[b].run.stages[k]["floor"]) for b in pad]))
-        rows = tuple(shard_batch(jnp.asarray(x, dtype), mesh) for x in rows)
-        rows += (shard_batch(jnp.asarray(active), mesh),)
+        rows = tuple(shard_batch(np.asarray(x, dtype), mesh) for x in rows)
+        rows += (shard_batch(active, mesh),)
         shared = (stage["blur"], stage["water"], first.optics, first.bounds)
-        out = jax.block_until_ready(_sharded_stage(rows, shared, stage["solver"],
-                                                   stage["config"], mesh))
+        out = jax.block_until_ready(per_device(_local_stage, rows, shared, stage["solver"],
+                                               stage["config"]))
         held.clear()
         held.update(held_rows(out[0]))
-        z, st, ks, hist, loss, img = (np.asarray(x) for x in out)
+        z, st, ks, hist, loss, img = (to_host(x) for x in out)
         return [{"z": z[b], "status": int(st[b]), "steps": int(ks[b]), "history": hist[b],
                  "loss": float(loss[b]), "image": img[b]} for b, _ in items]
 
@@ -273,4 +301,5 @@ def fit_drops_batch(targets, n_drops, *, steps: int, devices=None, **options) ->
 
 
 __all__ = ["DropBatch", "DropFit", "HeightfieldBatch", "HeightfieldFit", "device_mesh",
-           "fit_drops_batch", "fit_heightfield_batch", "held_rows", "shard_batch"]
+           "fit_drops_batch", "fit_heightfield_batch", "held_rows", "per_device", "shard_batch",
+           "to_host"]

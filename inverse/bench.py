@@ -96,6 +96,7 @@ def main(args) -> int:
               f"{summary['median_iterations']:>11.0f}"
               f"{' '.join(f'{s:.0f}' for s in summary['compile_fits_seconds']):>16}", flush=True)
 
+    report["batch"] = _bench_batch(targets, steps, schedule)
     _bench_pools(report, out, quick)
 
     r = 64 if quick else 128
@@ -111,6 +112,34 @@ def main(args) -> int:
     write_json(path, report)
     print(f"wrote {path}")
     return 0
+
+
+def _bench_batch(targets: list, steps: int, schedule, solver: str = "levenberg-marquardt") -> dict:
+    """The easy targets again as batches (`fit_drops_batch`, one batch per drop count, the
+    batch sharded over `jax.devices()`; `--host-devices K` splits the host CPU): success rate
+    and warm seconds per target (each batch is run twice: the first compiles)."""
+    import jax
+
+    import inverse as inv
+
+    rows = []
+    for m in sorted({t.shape[0] for t, _ in targets}):
+        group = [(t, img) for t, img in targets if t.shape[0] == m]
+        images = [img for _, img in group]
+        inv.fit_drops_batch(images, m, steps=steps, solver=solver, schedule=schedule)
+        batch = inv.fit_drops_batch(images, m, steps=steps, solver=solver, schedule=schedule)
+        for (true, _), fit in zip(group, batch.fits):
+            ce, se = recovery(true, fit.theta)
+            rows.append({"drops": m, "success": bool(ce <= 0.02 and se <= 0.05),
+                         "seconds": batch.wall_time / len(group)})
+    summary = {"solver": solver, "devices": [str(d) for d in jax.devices()],
+               "success_rate": float(np.mean([r["success"] for r in rows])),
+               "median_seconds_per_target": float(np.median([r["seconds"] for r in rows])),
+               "fits": rows}
+    print(f"{solver} as batches over {len(summary['devices'])} device(s): "
+          f"{100 * summary['success_rate']:.0f}% success, "
+          f"{summary['median_seconds_per_target']:.2f} s per target (warm)", flush=True)
+    return summary
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,6 +15,11 @@ initial heights of a water run (`water_steps=WATER_STEPS`), droplets
 drops all falling at update 0 (`drops-at-once`) — the last two are surfaces the water makes
 from rest by itself.
 
+Per resolution, the default method's fits once more as one batch (`fit_heightfield_batch`,
+the batch sharded over `jax.devices()`; `jaxcaustics bench design --host-devices K` splits
+the host CPU into K devices): seconds per target and the largest difference from the fits
+one by one.
+
 Per fit: SSIM and PSNR against the target, wall seconds (the first fit of each method and
 resolution compiles: it is flagged `compiled`; the logo goes first so that the photographs
 time warm), iterations, the largest slope and height the design needs, and the grain
@@ -82,6 +87,42 @@ def physical(resolution: int, names=("logo", "camera"), quick: bool = False, out
     return rows
 
 
+def batched(resolution: int, names, method: str, opts: dict, loop: dict) -> dict:
+    """All targets at `resolution` as one `fit_heightfield_batch` (sharded over
+    `jax.devices()`; run twice, the first run compiles), against the same fits one by one
+    (`loop[name, method] = (fit, seconds)`): **returns** the devices, rows per device,
+    seconds per target (first and warm), and the largest height and SSIM differences from
+    the one-by-one fits (float32: descent amplifies round-off differently batched, so the
+    heights differ by more than round-off while the quality does not)."""
+    import numpy as np
+
+    import inverse as inv
+
+    images = list(targets(resolution, names).values())
+    t0 = time.perf_counter()
+    inv.fit_heightfield_batch(images, **opts)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    batch = inv.fit_heightfield_batch(images, **opts)
+    warm = time.perf_counter() - t0
+    ones = [loop[n, method][0] for n in names]
+    row = {"resolution": resolution, "method": method, "targets": list(names),
+           "devices": list(batch.devices), "shards": [list(s) for s in batch.shards],
+           "first_seconds_per_target": first / len(names),
+           "seconds_per_target": warm / len(names),
+           "loop_warm_seconds": [loop[n, method][1] for n in names[1:]],
+           "max_height_difference": max(float(np.max(np.abs(b.height - f.height)))
+                                        for b, f in zip(batch.fits, ones)),
+           "ssim": [b.ssim for b in batch.fits], "loop_ssim": [f.ssim for f in ones]}
+    dssim = max(abs(a - b) for a, b in zip(row["ssim"], row["loop_ssim"]))
+    print(f"batch of {len(names)} at {resolution}² over {len(batch.devices)} device(s): "
+          f"{row['seconds_per_target']:.1f} s per target warm ({row['first_seconds_per_target']:.1f} "
+          f"s compiling; one by one, warm: {', '.join(f'{x:.1f}' for x in row['loop_warm_seconds'])} "
+          f"s); SSIM within {dssim:.3f} and heights within {row['max_height_difference']:.1e} "
+          f"of the one-by-one fits", flush=True)
+    return row
+
+
 def targets(resolution: int, names=None) -> dict:
     """Name → `(R, R)` luminance targets (mean 1) for the benchmark."""
     import skimage.data as data
@@ -126,13 +167,16 @@ def main(args) -> int:
           f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus)")
     print(f"{'target':<11}{'R':>5}{'method':>11}{'SSIM':>7}{'PSNR':>7}{'s':>8}{'its':>6}"
           f"{'slope':>7}{'max|h|':>8}{'grain':>7}")
+    report["batches"] = []
     for r in sizes:
+        loop = {}
         for name, target in targets(r, names).items():
             for method, opts in METHODS.items():
                 opts = opts | extra.get(method, {})
                 t0 = time.perf_counter()
                 fit = inv.fit_heightfield(target, **opts)
                 seconds = time.perf_counter() - t0
+                loop[name, method] = (fit, seconds)
                 row = {"target": name, "resolution": r, "method": method, "ssim": fit.ssim,
                        "psnr": fit.psnr, "seconds": seconds, "iterations": fit.iterations,
                        "max_slope": fit.max_slope, "max_height": fit.max_height,
@@ -147,6 +191,8 @@ def main(args) -> int:
                     pic = os.path.join(out, f"design_{name}_{r}.png")
                     write_summary(pic, fit.image / fit.image.mean(), fit.target, fit.history,
                                   fit.stage_ends)
+        default = METHODS["transport"] | extra.get("transport", {})
+        report["batches"].append(batched(r, names, "transport", default, loop))
         path = os.path.join(out, "design.json")
         write_json(path, report)  # after each size: a partial run still leaves its rows
     report["physical"] = physical(32 if quick else 64, quick=quick)

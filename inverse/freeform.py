@@ -291,17 +291,21 @@ def _current(plan: _Plan, u, hyper, size: int):
     return np.asarray(s, np.float64), np.asarray(img, np.float64)
 
 
-def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=None,
-        callback=None, verbose=False, time_stages=False):
+def run(plan: _Plan, targets: np.ndarray, *, runner=None, lm_runner=None, place=None,
+        fetch=None, progress=None, callback=None, verbose=False, time_stages=False):
     """The coarse-to-fine stages on a batch of prepared targets `(B, R, R)` (mean 1).
 
     `runner(states, targets, optics, hyper, cfg)` runs one chunk (default `_design.chunk_jit`),
-    `place(x)` puts an array with a leading batch axis on the devices (default as is).
+    `lm_runner(us, targets, optics, hyper, cfg, solver)` one least-squares stage (default
+    `_design.lm_stage_jit`), `place(x)` puts an array with a leading batch axis on the devices
+    (default as is) and `fetch(x)` brings such an array back whole (default `np.asarray`).
 
     **Returns:** a dict of `(B, …)` numpy arrays and per-stage timings.
     """
     runner = core.chunk_jit if runner is None else runner
+    lm_runner = core.lm_stage_jit if lm_runner is None else lm_runner
     place = (lambda x: x) if place is None else place
+    fetch = np.asarray if fetch is None else fetch
     dtype = plan.dtype
     h = _initial(plan, targets)
     batch = targets.shape[0]
@@ -318,11 +322,11 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
             cfg = core.Config(size, it, plan.method, plan.levels, plan.water_steps)
             solver = optx.LevenbergMarquardt(rtol=LM_RTOL, atol=LM_ATOL)
             if time_stages:
-                jax.block_until_ready(core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver))
+                jax.block_until_ready(lm_runner(states[0], tk, plan.optics, hyper, cfg, solver))
             t0 = time.perf_counter()
-            u, losses = core.lm_stage_jit(states[0], tk, plan.optics, hyper, cfg, solver)
+            u, losses = lm_runner(states[0], tk, plan.optics, hyper, cfg, solver)
             states = (u,) + states[1:]
-            losses = np.asarray(losses, np.float64)
+            losses = np.asarray(fetch(losses), np.float64)
             done += it
             if progress is not None:
                 progress({"stage": k, "size": size, "done": done, "total": total_its,
@@ -340,7 +344,7 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
             t0 = time.perf_counter()
         for piece in pieces:
             states, losses = runner(states, tk, plan.optics, hyper, cfg)
-            losses = np.asarray(losses, np.float64)
+            losses = np.asarray(fetch(losses), np.float64)
             stage_losses.append(losses)
             done += piece
             if progress is not None:
@@ -352,7 +356,7 @@ def run(plan: _Plan, targets: np.ndarray, *, runner=None, place=None, progress=N
         losses = np.concatenate(stage_losses, axis=1)
         histories.append(losses)
         ends.append(sum(x.shape[1] for x in histories) - 1)
-        h = np.asarray(core.design_jit(states[0], hyper, cfg), np.float64)
+        h = np.asarray(fetch(core.design_jit(states[0], hyper, cfg)), np.float64)
         info = {"stage": k, "size": size, "grid": n, "iterations": int(it),
                 "loss": float(np.mean(losses[:, -1])), "seconds": seconds,
                 "seconds_per_iteration": seconds / it}

@@ -140,6 +140,13 @@ def cmd_bench(args) -> int:
     """Run `jaxcaustics bench WHAT`: the benchmark registered under that name."""
     with option("--out"):
         check_output_folder(args.out)
+    if args.host_devices is not None:
+        import jax
+
+        try:  # before any JAX operation: the CPU client is made with this many devices
+            jax.config.update("jax_num_cpu_devices", args.host_devices)
+        except RuntimeError as e:
+            raise ValueError(f"--host-devices must be set before JAX starts: {e}") from None
     return _registered(BENCHMARKS)[args.what].load()(args)
 
 
@@ -149,6 +156,9 @@ def add_bench(sub) -> None:
     b.add_argument("what", choices=sorted(_registered(BENCHMARKS)))
     b.add_argument("--quick", action="store_true", help="small sizes, few repeats (smoke run)")
     b.add_argument("--out", default="bench", help="folder for JSON/PNG results")
+    b.add_argument("--host-devices", type=integer(1, 1024), default=None, metavar="K",
+                   help="split the host CPU into K JAX devices: the batched fits of `bench "
+                        "design` and `bench inverse` shard their batch over jax.devices()")
     b.set_defaults(func=cmd_bench)
 
 

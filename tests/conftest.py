@@ -6,10 +6,15 @@ process intermittently in full runs (`Fatal Python error: Aborted` in
 `compilation_cache.put_executable_and_time`), so the suite runs without the cache unless
 `JAXCAUSTICS_TEST_CACHE` names a folder for it; the command line's own cache
 (`jaxcaustics.compile_cache`) is opted out here for the same reason.
+
+`JAXCAUSTICS_TEST_TIMES=FILE` appends each test's CPU and wall seconds to FILE (JSON lines), a
+profile of the suite that a loaded machine distorts less than `--durations`.
 """
 
 import fcntl
+import json
 import os
+import time
 
 import jax
 import pytest
@@ -26,19 +31,32 @@ def pytest_configure(config):
         "markers", "alone: a wall-clock bound; runs while the other workers run no test")
 
 
+def _cpu_seconds():
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
 def pytest_runtest_protocol(item, nextitem):
     """Every test, with its fixtures' set-up and teardown, holds a shared lock on a file all
     workers see; an `alone` test takes it exclusively, so it starts once the other worker's
     current test has ended and the other worker waits until it is done (a load test's frame
     ages measure the viewer, not a neighbour compiling on the same 2 cores)."""
+    times = os.environ.get("JAXCAUSTICS_TEST_TIMES")
+    if times:  # a profile of the suite: each test's CPU time (XLA's threads, subprocesses)
+        cpu, wall = _cpu_seconds(), time.perf_counter()
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         yield
-        return
-    lock = item.config._tmp_path_factory.getbasetemp().parent / "alone.lock"
-    with open(lock, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX if item.get_closest_marker("alone") else fcntl.LOCK_SH)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    else:
+        lock = item.config._tmp_path_factory.getbasetemp().parent / "alone.lock"
+        with open(lock, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX if item.get_closest_marker("alone") else fcntl.LOCK_SH)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+    if times:
+        row = {"test": item.nodeid, "cpu_s": _cpu_seconds() - cpu,
+               "wall_s": time.perf_counter() - wall}
+        with open(times, "a") as f:
+            f.write(json.dumps(row) + "\n")

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -281,6 +283,30 @@ def test_running_a_command_loads_only_its_registration():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "0 False"
+
+
+def test_bench_host_devices(tmp_path, monkeypatch, capsys):
+    # In a fresh process the benchmark sees K host CPU devices (what the batched fits of
+    # `bench design` and `bench inverse` shard over); in this one JAX has started already,
+    # which is said, naming the option; K is bounded.
+    code = ("import jax, jaxcaustics.cli as cli\n"
+            "from jaxcaustics.benchmarks import water\n"
+            "water.main = lambda args: print('devices', len(jax.devices())) or 0\n"
+            f"print('rc', cli.main(['bench', 'water', '--host-devices', '3', '--out', {str(tmp_path)!r}]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["devices", "3", "rc", "0"], r.stdout
+    from jaxcaustics.benchmarks import water
+
+    monkeypatch.setattr(water, "main", _fail_with(AssertionError("the benchmark ran")))
+    jax.numpy.zeros(1).block_until_ready()
+    assert cli.main(["bench", "water", "--host-devices", "2", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--host-devices must be set before JAX starts" in err, err
+    _assert_one_line(err, "bench")
+    assert cli.main(["bench", "water", "--host-devices", "0", "--out", str(tmp_path)]) == 2
+    assert "--host-devices: must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_bench_checks_out_before_running(tmp_path, monkeypatch, capsys):
