@@ -9,7 +9,7 @@ additively). In two-level form, with the carry `(h_prev, h)` and `A = (1 + λ) I
 Its transpose maps the cotangents `(p, q)` of `(h_prev, h)` to `(−λ q, p + A q)`; writing
 `p = −λ q_prev` this is `(q_prev, q) ← (q, A q − λ q_prev)`: **the same update**, run backwards
 in time. So the vector–Jacobian product of `simulate` with respect to the initial state and
-the drops is the adjoint scheme run through the same fused kernel (`water._leapfrog_steps`),
+the drops is the adjoint scheme run through the same fused kernel (`water._levels_steps`),
 seeded by the cotangents of the final state, with those of the saved frames added to `q` at
 their times, and read out (`p + q`, pulled back through `drop_profile`) at the steps where
 drops fell. It stores nothing per step: memory does not grow with `steps`.
@@ -134,12 +134,15 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
     n, dtype = ct_h.shape[0], ct_h.dtype
     when = None if drops is None else drops[3]
 
-    def read(acc, dbar, t):
-        """Pull the cotangent `dbar` `(N, N)` of the fields added at step `t` back to the
-        drops' parameters; accumulate into `acc`."""
+    def read(acc, levels, t):
+        """Pull the cotangent `q − λ q_prev` of the fields added at step `t` (from `levels`, a
+        `water._to_levels` carry, read only where a drop fell) back to the drops' parameters;
+        accumulate into `acc`."""
 
         def pull(acc):
             center, radius, strength, _ = drops
+            qp, q = water._from_levels(levels)
+            dbar = q - lam * qp
 
             def profiles(c, r, s):
                 return water._drops_at(n, when, t, c, r, s, dtype)
@@ -157,7 +160,7 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
         lq = water._laplacian(q, boundary)
         qp, q = q, (p + q) + lam * (q + k * lq)  # (p, q) ← (−λ q, p + A q)
         if when is not None:
-            acc = read(acc, q - lam * qp, t_end - 1)
+            acc = read(acc, (qp, q), t_end - 1)
         qp, q, acc = _retreat(qp, q, acc, k, lam, boundary, m - 1, t_end - 1, when, read)
         return -lam * qp, q, acc
 
@@ -181,59 +184,54 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
 
 def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     """Reverse `steps` updates in two-level form from absolute step `t_top` down to
-    `t_top − steps`, calling `read(acc, q − λ q_prev, t)` after reversing update `t` where a
-    drop fell. Fused in chunks of `water._FUSE` reversed updates (the forward kernel); a chunk
-    with a drop strictly inside takes single steps (`lax.cond`), as `water._advance`."""
+    `t_top − steps`, calling `read(acc, levels, t)` after reversing update `t` where a drop
+    fell. Fused in chunks of reversed updates through the forward kernel and its layout
+    (`water._to_levels`, `water._levels_steps`); a chunk with a drop strictly inside takes
+    single steps (`lax.cond`), as `water._advance_levels`."""
     if steps == 0:
         return qp, q, acc
-    fuse = water._FUSE if q.shape[0] >= water._FUSE else 1
+    c = water._to_levels(qp, q, boundary, steps)
+    fuse = water._FUSE if len(c) == 3 else water._FUSE_UNPACKED
 
-    def one(qp, q):
-        return water._leapfrog_steps(qp, q, k, lam, boundary, 1)
-
-    def single(c, t):  # reverse update t, then read the drops that fell at t
-        qp, q, acc = c
-        qp, q = one(qp, q)
+    def single(cc, t):  # reverse update t, then read the drops that fell at t
+        c, acc = cc
+        c = water._levels_steps(c, k, lam, boundary, 1)
         if when is not None:
-            acc = read(acc, q - lam * qp, t)
-        return qp, q, acc
+            acc = read(acc, c, t)
+        return c, acc
 
-    def chunk(c, t_hi):  # reverse updates t_hi − 1, …, t_hi − fuse
-        if fuse == 1:
-            return single(c, t_hi - 1)
-
-        def fast(c):
-            qp, q, acc = c
-            qp, q = water._leapfrog_steps(qp, q, k, lam, boundary, fuse)
+    def chunk(cc, t_hi):  # reverse updates t_hi − 1, …, t_hi − fuse
+        def fast(cc):
+            c, acc = cc
+            c = water._levels_steps(c, k, lam, boundary, fuse)
             if when is not None:
-                acc = read(acc, q - lam * qp, t_hi - fuse)
-            return qp, q, acc
+                acc = read(acc, c, t_hi - fuse)
+            return c, acc
 
         if when is None:
-            return fast(c)
+            return fast(cc)
 
-        def slow(c):
+        def slow(cc):
             for j in range(1, fuse + 1):
-                c = single(c, t_hi - j)
-            return c
+                cc = single(cc, t_hi - j)
+            return cc
 
         inside = jnp.any((when > t_hi - fuse) & (when < t_hi))
-        return jax.lax.cond(inside, slow, fast, c)
+        return jax.lax.cond(inside, slow, fast, cc)
 
     chunks, rest = divmod(steps, fuse)
-    c, t = (qp, q, acc), jnp.asarray(t_top, jnp.int32)
+    cc, t = (c, acc), jnp.asarray(t_top, jnp.int32)
     # Step indices are carried, not scanned over as arrays: nothing grows with `steps`.
     if chunks:
         def body(ct, _):
             return (chunk(ct[0], ct[1]), ct[1] - fuse), None
 
-        c, t = jax.lax.scan(body, (c, t), None, length=chunks)[0]
-    if rest:
-        def body1(ct, _):
-            return (single(ct[0], ct[1] - 1), ct[1] - 1), None
-
-        c = jax.lax.scan(body1, (c, t), None, length=rest)[0][0]
-    return c
+        cc, t = jax.lax.scan(body, (cc, t), None, length=chunks)[0]
+    for j in range(rest):  # rest < fuse
+        cc = single(cc, t - 1 - j)
+    c, acc = cc
+    qp, q = water._from_levels(c)
+    return qp, q, acc
 
 
 def _split(inputs):
