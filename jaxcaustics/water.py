@@ -578,25 +578,20 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     def single(c, t):
         return _levels_steps(drop_in(c, t), k, lam, boundary, 1)
 
-    def chunk(c, t):
-        if fuse == 1:
-            return single(c, t)
-        c = drop_in(c, t)
+    def singles(c, t, count):  # `count` single steps from step t (one compiled body)
+        def body(ct, _):
+            return (single(*ct), ct[1] + 1), None
 
+        return jax.lax.scan(body, (c, t), None, length=count)[0][0]
+
+    def chunk(c, t):
         def fast(c):
-            return _levels_steps(c, k, lam, boundary, fuse)
+            return _levels_steps(drop_in(c, t), k, lam, boundary, fuse)
 
         if when is None:
             return fast(c)
-
-        def slow(c):
-            c = _levels_steps(c, k, lam, boundary, 1)
-            for j in range(1, fuse):
-                c = single(c, t + j)
-            return c
-
         inside = jnp.any((when > t) & (when < t + fuse))
-        return jax.lax.cond(inside, slow, fast, c)
+        return jax.lax.cond(inside, lambda c: singles(c, t, fuse), fast, c)
 
     # Step indices are carried (not scanned over as arrays): nothing here grows with `steps`.
     # The packed scratch level is not carried between blocks (nor stored by checkpointing).
@@ -621,8 +616,8 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
         if tail:
             levels, t = run(levels, t, tail)
         c = levels + tuple(scratch)
-    for j in range(rest):  # rest < _FUSE
-        c = single(c, t + j)
+    if rest:
+        c = singles(c, t, rest)
     return c
 
 

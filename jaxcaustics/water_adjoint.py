@@ -200,6 +200,12 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
             acc = read(acc, c, t)
         return c, acc
 
+    def singles(cc, t_hi, count):  # reverse updates t_hi − 1, …, t_hi − count (one body)
+        def body(ct, _):
+            return (single(ct[0], ct[1] - 1), ct[1] - 1), None
+
+        return jax.lax.scan(body, (cc, t_hi), None, length=count)[0][0]
+
     def chunk(cc, t_hi):  # reverse updates t_hi − 1, …, t_hi − fuse
         def fast(cc):
             c, acc = cc
@@ -210,14 +216,8 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
 
         if when is None:
             return fast(cc)
-
-        def slow(cc):
-            for j in range(1, fuse + 1):
-                cc = single(cc, t_hi - j)
-            return cc
-
         inside = jnp.any((when > t_hi - fuse) & (when < t_hi))
-        return jax.lax.cond(inside, slow, fast, cc)
+        return jax.lax.cond(inside, lambda cc: singles(cc, t_hi, fuse), fast, cc)
 
     chunks, rest = divmod(steps, fuse)
     cc, t = (c, acc), jnp.asarray(t_top, jnp.int32)
@@ -227,8 +227,8 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
             return (chunk(ct[0], ct[1]), ct[1] - fuse), None
 
         cc, t = jax.lax.scan(body, (cc, t), None, length=chunks)[0]
-    for j in range(rest):  # rest < fuse
-        cc = single(cc, t - 1 - j)
+    if rest:
+        cc = singles(cc, t, rest)
     c, acc = cc
     qp, q = water._from_levels(c)
     return qp, q, acc
