@@ -505,10 +505,14 @@ def _packed_update(xp, x, k, lam):
     return lax.pad(new, z, ((1, 1, 0), (0, 0, 0)))
 
 
-def _to_levels(hp, h, boundary, steps: int):
+def _to_levels(hp, h, boundary, steps: int, packed: bool = True):
     """The time loops' carry for `steps` updates from `(h_prev, h)` `(N, N)`: `(hp, h)`, or for
-    reflecting edges and runs of at least one chunk the packed `(hp, h, scratch)`."""
-    if boundary == "periodic" or steps < _FUSE:
+    reflecting edges, runs of at least one chunk and `packed` the packed `(hp, h, scratch)`.
+
+    `packed=False` is for reverse-mode autodiff of the loop (the `k`, `λ` cotangents): the
+    transposes of the packed layout's flat slices and output pad (pads of the flat cotangent)
+    ran 1.4–4× slower than those of the zero-padded shifts (`bench water`, 128²…1024²)."""
+    if boundary == "periodic" or steps < _FUSE or not packed:
         return hp, h
     p = _pack(hp)
     return p, _pack(h), jnp.zeros_like(p)
@@ -621,29 +625,32 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     return c
 
 
-def _advance(h, v, k, lam, boundary, steps: int, t0, when=None, field=None):
+def _advance(h, v, k, lam, boundary, steps: int, t0, when=None, field=None, packed=True):
     """`steps` updates of `(h, v)` `(N, N)` from step index `t0` (see `_advance_levels`), in
-    two-level (leapfrog) form: `v = h − h_prev`, converted on entry and exit."""
+    two-level (leapfrog) form: `v = h − h_prev`, converted on entry and exit. `packed`: as
+    `_to_levels`."""
     if steps == 0:
         return h, v
-    c = _advance_levels(_to_levels(h - v, h, boundary, steps), k, lam, boundary, steps, t0,
-                        when, field)
+    c = _advance_levels(_to_levels(h - v, h, boundary, steps, packed), k, lam, boundary, steps,
+                        t0, when, field)
     hp, h = _from_levels(c)
     return h, h - hp
 
 
-def _evolve(h, v, k, lam, boundary, steps: int, save_every: int | None, start, when, field):
+def _evolve(h, v, k, lam, boundary, steps: int, save_every: int | None, start, when, field,
+            packed=True):
     """The time loop of `simulate` on arrays: `(h, v)` after `steps` updates from step index
     `start`, with `(steps // save_every, N, N)` frames appended when `save_every` is set.
 
-    `when`, `field`: as `_advance`. Linear in `(h, v, field)` for fixed `k`, `λ`."""
+    `when`, `field`: as `_advance`; `packed`: as `_to_levels`. Linear in `(h, v, field)` for
+    fixed `k`, `λ`."""
     if save_every is None:
-        return _advance(h, v, k, lam, boundary, steps, start, when, field)
+        return _advance(h, v, k, lam, boundary, steps, start, when, field, packed)
     if steps == 0:
         return h, v, jnp.zeros((0,) + h.shape, h.dtype)
     # The carry stays in the loop's layout across frames (packed when every frame is at least
     # one chunk); only each frame's height is unpacked.
-    c = _to_levels(h - v, h, boundary, save_every)
+    c = _to_levels(h - v, h, boundary, save_every, packed)
 
     def frame(c, t0):
         c = _advance_levels(c, k, lam, boundary, save_every, t0, when, field)

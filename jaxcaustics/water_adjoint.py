@@ -43,17 +43,22 @@ from jax.interpreters import ad
 from . import water
 
 
-def _plain(boundary, steps, save_every, h, v, k, lam, drops, start):
-    """The time loop itself (`water._evolve`) with the drops' profiles as added fields."""
+def _plain(boundary, steps, save_every, h, v, k, lam, drops, start, packed=False):
+    """The time loop itself (`water._evolve`) with the drops' profiles as added fields.
+
+    `packed`: the fast layout of the forward kernel (`water._to_levels`); the default (`False`)
+    is the layout whose plain reverse-mode autodiff is fast (the `k`, `λ` cotangents), the
+    same numbers bit for bit."""
     if drops is None:
-        return water._evolve(h, v, k, lam, boundary, steps, save_every, start, None, None)
+        return water._evolve(h, v, k, lam, boundary, steps, save_every, start, None, None,
+                             packed)
     center, radius, strength, when = drops
     n, dtype = h.shape[0], h.dtype
 
     def field(t):
         return water._drops_at(n, when, t, center, radius, strength, dtype)
 
-    return water._evolve(h, v, k, lam, boundary, steps, save_every, start, when, field)
+    return water._evolve(h, v, k, lam, boundary, steps, save_every, start, when, field, packed)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
@@ -66,7 +71,7 @@ def evolve(boundary, steps, save_every, h, v, k, lam, drops, start):
 
     **Returns:** `(h, v)`, or `(h, v, frames)` with `frames` `(steps // save_every, N, N)`.
     """
-    return _plain(boundary, steps, save_every, h, v, k, lam, drops, start)
+    return _plain(boundary, steps, save_every, h, v, k, lam, drops, start, packed=True)
 
 
 def _is_zero(t):
@@ -81,7 +86,7 @@ def _evolve_jvp(boundary, steps, save_every, primals, tangents):
     h, v, k, lam, drops, start = primals
     th, tv, tk, tlam, tdrops, _ = tangents
     if _is_zero(tk) and _is_zero(tlam):
-        out, t_out = _plain(boundary, steps, save_every, *primals), None
+        out, t_out = _plain(boundary, steps, save_every, *primals, packed=True), None
     else:  # the coefficients need the forward trajectory: checkpointed autodiff (module doc)
         out, t_out = jax.jvp(
             lambda k, lam: _plain(boundary, steps, save_every, h, v, k, lam, drops, start),

@@ -148,6 +148,12 @@ def bench_size(n, repeats):
         grads[method](state.height).block_until_ready()
         grad_first[method] = time.perf_counter() - t
     g_adj, g_ad = (np.asarray(grads[m](state.height)) for m in GRADIENTS)
+    # The pullback alone (the cotangent of the final height given): what the adjoint scheme
+    # costs; a gradient of a loss adds the forward run that the loss's cotangent needs.
+    vjp = jax.jit(lambda h, ct: jax.vjp(
+        lambda h: jc.simulate(jc.WaterState(h, state.velocity), params, steps).height,
+        h)[1](ct)[0])
+    vjp(state.height, state.height).block_until_ready()
     grad_diff = float(np.max(np.abs(g_adj - g_ad)) / np.max(np.abs(g_ad)))
 
     hb, vb, lap = h0.copy(), v0.copy(), np.empty_like(h0)
@@ -156,12 +162,14 @@ def bench_size(n, repeats):
         "numpy": lambda: numpy_simulate(hb, vb, k, lam, steps, lap),
         "grad": lambda: grads["adjoint"](state.height).block_until_ready(),
         "grad_autodiff": lambda: grads["autodiff"](state.height).block_until_ready(),
+        "vjp": lambda: vjp(state.height, state.height).block_until_ready(),
     }
     times = _median_times(fns, repeats)
     med = {name: float(np.median(ts)) for name, ts in times.items()}
     ratio = float(np.median(np.array(times["numpy"]) / np.array(times["ours"])))
     grad_x = float(np.median(np.array(times["grad"]) / np.array(times["ours"])))
     grad_ad_x = float(np.median(np.array(times["grad_autodiff"]) / np.array(times["ours"])))
+    vjp_x = float(np.median(np.array(times["vjp"]) / np.array(times["ours"])))
     cells = n * n * steps
     return {
         "n": n,
@@ -175,6 +183,8 @@ def bench_size(n, repeats):
         "grad_compile_s": max(0.0, grad_first["adjoint"] - med["grad"]),
         "grad_s_per_call": med["grad"],
         "grad_over_forward": grad_x,
+        "vjp_s_per_call": med["vjp"],
+        "vjp_over_forward": vjp_x,
         "grad_autodiff_compile_s": max(0.0, grad_first["autodiff"] - med["grad_autodiff"]),
         "grad_autodiff_s_per_call": med["grad_autodiff"],
         "grad_autodiff_over_forward": grad_ad_x,
@@ -317,7 +327,7 @@ def main(args) -> int:
           f"{jax.devices()[0].device_kind} ({os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f}); gradients: adjoint (simulate) and checkpointed autodiff")
     header = (f"{'N':>5} {'steps':>6} {'ours Mcell/s':>13} {'numpy Mcell/s':>14} {'ratio':>6} "
-              f"{'compile s':>9} {'adj ×fwd':>8} {'autodiff ×fwd':>13} {'GB/s eff':>8} "
+              f"{'compile s':>9} {'adj ×fwd':>8} {'vjp ×fwd':>8} {'autodiff ×fwd':>13} {'GB/s eff':>8} "
               f"{'% peak':>6}")
     print(header)
     rows = []
@@ -327,6 +337,7 @@ def main(args) -> int:
         print(f"{n:>5} {r['steps_per_call']:>6} {r['ours_cell_updates_per_s'] / 1e6:>13.0f} "
               f"{r['numpy_cell_updates_per_s'] / 1e6:>14.0f} {r['ratio_ours_over_numpy']:>6.2f} "
               f"{r['compile_s']:>9.2f} {r['grad_over_forward']:>8.2f} "
+              f"{r['vjp_over_forward']:>8.2f} "
               f"{r['grad_autodiff_over_forward']:>13.2f} "
               f"{r['effective_bandwidth_GBps']:>8.1f} "
               f"{100 * r['fraction_of_arithmetic_peak']:>6.1f}", flush=True)
