@@ -1,6 +1,7 @@
 """The fused (two-level, whole-grid chunks) water kernel agrees with single `step`s, and
 differentiates."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,8 +11,8 @@ from helpers import BOUNDARIES, check_grads64
 from jaxcaustics import water
 from jaxcaustics.water import Drops
 
-# Chunks start at multiples of water._FUSE (2): drops at a chunk start (0, 4, 6), strictly
-# inside a chunk (3, 11), on the last update (19, inside the last chunk) and never (40).
+# Chunks start at multiples of water._FUSE (3): drops at a chunk start (0, 3, 6), strictly
+# inside a chunk (4, 11), on the last update (19, in the single-step tail) and never (40).
 STEPS = (0, 2, 7, 20)
 DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
 
@@ -60,6 +61,34 @@ def test_fused_equals_single_steps(boundary, dtype, n):
             assert out.height.dtype == dtype
             np.testing.assert_allclose(out.height, ref.height, **tol)
             np.testing.assert_allclose(out.velocity, ref.velocity, **tol)
+
+
+@pytest.mark.parametrize("n", [16, 23])
+def test_packed_layout_is_bitwise_the_clamped_update(n):
+    """The packed layout of reflecting runs (zero margin rows and gap column, three rotating
+    levels) computes the zero-padded whole-grid update bit for bit, and its margins and gap
+    column stay exactly zero."""
+    rng = np.random.default_rng(2)
+    hp, h = (jnp.asarray(rng.standard_normal((n, n)), jnp.float32) for _ in range(2))
+    k, lam = jnp.float32(0.5), jnp.float32(0.995)
+    steps = 2 * water._FUSE + 1
+
+    def packed(hp, h, k, lam):
+        c = water._to_levels(hp, h, "reflect", steps)
+        assert len(c) == 3 and c[0].shape == (n + 2, n + 1)
+        c = water._levels_steps(c, k, lam, "reflect", steps)
+        return water._from_levels(c), c[:2]
+
+    def clamped(hp, h, k, lam):
+        for _ in range(steps):
+            hp, h = water._leapfrog_clamped(hp, h, k, lam)
+        return hp, h
+
+    (got, buffers), ref = jax.jit(packed)(hp, h, k, lam), jax.jit(clamped)(hp, h, k, lam)
+    for a, b in zip(got, ref):
+        assert np.array_equal(a, b)
+    for x in map(np.asarray, buffers):
+        assert not x[0].any() and not x[-1].any() and not x[:, -1].any()
 
 
 def test_chunks_and_frames_agree():
