@@ -295,14 +295,23 @@ def drop_profile(n: int, center, radius, strength, dtype=jnp.float32) -> jnp.nda
     strength = as_float_array("strength", strength, shape=(), dtype=dtype)
     x, z = grid.mesh(n, dtype)
     d2 = (x - center[0]) ** 2 + (z - center[1]) ** 2
-    # s/2·(1 − cos(π(1 − d/r))) = s/2·(1 + cos(π d/r)) for d < r. `cos(√y)`, y = (π d/r)², is
-    # smooth in d²: near y = 0 use its Taylor series (double `where`), so first *and* second
-    # derivatives are right when the centre sits on a sample (a plain sqrt gives a wrong Hessian).
-    y = (jnp.pi**2) * d2 / (radius * radius)
-    small = y < 1e-4
-    ys = jnp.where(small, 1.0, y)
-    c = jnp.where(small, 1.0 - y / 2 + y * y / 24 - y**3 / 720, jnp.cos(jnp.sqrt(ys)))
-    return jnp.where(y < jnp.pi**2, 0.5 * strength * (1.0 + c), 0.0)
+    # s/2·(1 − cos(π(1 − d/r))) = s/2·(1 + cos(π d/r)) = s·cos²(π d/(2r)) for d < r, with
+    # cos(√u), u = (π d/(2r))² ∈ [0, π²/4], as its Taylor series in u: smooth in d² (first and
+    # second derivatives right also where the centre sits on a sample) and a vectorised
+    # polynomial (XLA CPU's cos ran ~20× slower; drops fall in the time loop).
+    u = (0.25 * jnp.pi**2) * d2 / (radius * radius)
+    c = _cos_sqrt(jnp.minimum(u, 0.25 * jnp.pi**2))
+    return jnp.where(u < 0.25 * jnp.pi**2, strength * (c * c), 0.0)
+
+
+def _cos_sqrt(u):
+    """`cos(√u)` for `u ∈ [0, π²/4]`: Taylor series in `u` (Horner), truncated below the
+    dtype's round-off (8 terms for float32, 12 for float64: the next term is < 1e-10, 1e-19)."""
+    terms = 12 if u.dtype.itemsize >= 8 else 8
+    acc = jnp.full_like(u, (-1) ** (terms - 1) / math.factorial(2 * terms - 2))
+    for k in range(terms - 2, -1, -1):
+        acc = acc * u + (-1) ** k / math.factorial(2 * k)
+    return acc
 
 
 def add_drop(state: WaterState, center, radius, strength) -> WaterState:
@@ -399,10 +408,14 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
     `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units)."""
     falls = (when == t).astype(dtype)
 
-    def one(c, r, s, w):
-        return drop_profile(n, c, r, s * w, dtype)
+    # Accumulated drop by drop (a scan: one compiled body for any M); the vmapped profiles
+    # summed over the drop axis ran ~10× slower (XLA CPU's reduction of an (M, N, N) array).
+    def one(acc, xs):
+        c, r, s, w = xs
+        return acc + drop_profile(n, c, r, s * w, dtype), None
 
-    return jnp.sum(jax.vmap(one)(center, radius, strength, falls), axis=0).astype(dtype)
+    acc = jnp.zeros((n, n), dtype)
+    return jax.lax.scan(one, acc, (center, radius, strength.astype(dtype), falls))[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -553,6 +566,20 @@ def _leapfrog_steps(hp, h, k, lam, boundary, count: int):
                                       count))
 
 
+_DROP_CHUNK = 4 * _FUSE
+"""Steps per chunk of packed runs with scheduled drops. Each chunk is then a `lax.cond` (single
+steps where a drop falls inside it), which copies the carry in and out; longer chunks amortise
+that (side by side at 256² × 305 steps with 3 drops: 3-step chunks ran at ~300 Mcell/s,
+less than half the rate without drops)."""
+
+
+def _chunk(c, when):
+    """Steps per chunk for a `_to_levels` carry `c`, with (`when` not `None`) or without drops."""
+    if len(c) == 2:
+        return _FUSE_UNPACKED
+    return _FUSE if when is None else _DROP_CHUNK
+
+
 def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     """`steps` updates of a `_to_levels` carry from step index `t0`, adding scheduled fields;
     checkpointed in blocks.
@@ -568,7 +595,7 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     """
     if steps == 0:
         return c
-    fuse = _FUSE if len(c) == 3 else _FUSE_UNPACKED
+    fuse = _chunk(c, when)
 
     def drop_in(c, t):
         if when is None:
