@@ -566,18 +566,12 @@ def _leapfrog_steps(hp, h, k, lam, boundary, count: int):
                                       count))
 
 
-_DROP_CHUNK = 4 * _FUSE
-"""Steps per chunk of packed runs with scheduled drops. Each chunk is then a `lax.cond` (single
-steps where a drop falls inside it), which copies the carry in and out; longer chunks amortise
-that (side by side at 256² × 305 steps with 3 drops: 3-step chunks ran at ~300 Mcell/s,
-less than half the rate without drops)."""
+def _chunk(c):
+    """Steps per chunk for a `_to_levels` carry `c`.
 
-
-def _chunk(c, when):
-    """Steps per chunk for a `_to_levels` carry `c`, with (`when` not `None`) or without drops."""
-    if len(c) == 2:
-        return _FUSE_UNPACKED
-    return _FUSE if when is None else _DROP_CHUNK
+    Longer chunks with drops (one `lax.cond` per chunk, which copies the carry) were measured
+    no faster side by side at 128² × 60 and 256² × 305 steps (6 and 12 against 3; load ~16)."""
+    return _FUSE if len(c) == 3 else _FUSE_UNPACKED
 
 
 def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
@@ -595,7 +589,7 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     """
     if steps == 0:
         return c
-    fuse = _chunk(c, when)
+    fuse = _chunk(c)
 
     def drop_in(c, t):
         if when is None:

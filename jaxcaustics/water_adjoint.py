@@ -196,7 +196,7 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     if steps == 0:
         return qp, q, acc
     c = water._to_levels(qp, q, boundary, steps)
-    fuse = water._chunk(c, when)
+    fuse = water._chunk(c)
 
     def single(cc, t):  # reverse update t, then read the drops that fell at t
         c, acc = cc
