@@ -408,14 +408,31 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
     `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units)."""
     falls = (when == t).astype(dtype)
 
-    # Accumulated drop by drop (a scan: one compiled body for any M); the vmapped profiles
-    # summed over the drop axis ran ~10× slower (XLA CPU's reduction of an (M, N, N) array).
+    # Accumulated drop by drop: unrolled for up to `_UNROLLED_DROPS` drops, else a scan (one
+    # compiled body). The vmapped profiles summed over the drop axis ran ~10× slower (XLA
+    # CPU's reduction of an `(M, N, N)` array: 2.3 vs 0.11 ms for 3 drops at 256²); a scan is
+    # as fast forward but its pullback made the end-to-end gradient ~1.7× slower.
+    # Each profile is rematerialised under autodiff (`jax.checkpoint`): its polynomial's
+    # intermediates would otherwise be residuals of every chunk's `lax.cond` in the
+    # checkpointed time loop (that doubled the end-to-end autodiff gradient).
+    strength = strength.astype(dtype)
+    profile = jax.checkpoint(lambda c, r, s: drop_profile(n, c, r, s, dtype))
+    m = center.shape[0]
+    if m <= _UNROLLED_DROPS:
+        acc = jnp.zeros((n, n), dtype)
+        for i in range(m):
+            acc = acc + profile(center[i], radius[i], strength[i] * falls[i])
+        return acc
+
     def one(acc, xs):
         c, r, s, w = xs
-        return acc + drop_profile(n, c, r, s * w, dtype), None
+        return acc + profile(c, r, s * w), None
 
-    acc = jnp.zeros((n, n), dtype)
-    return jax.lax.scan(one, acc, (center, radius, strength.astype(dtype), falls))[0]
+    return jax.lax.scan(one, jnp.zeros((n, n), dtype), (center, radius, strength, falls))[0]
+
+
+_UNROLLED_DROPS = 16
+"""Schedules of up to this many drops sum their profiles unrolled (`_drops_at`)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -610,13 +627,23 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
         return jax.lax.scan(body, (c, t), None, length=count)[0][0]
 
     def chunk(c, t):
-        def fast(c):
-            return _levels_steps(drop_in(c, t), k, lam, boundary, fuse)
+        inside = None if when is None else jnp.any((when > t) & (when < t + fuse))
+        if len(c) == 2:  # unpacked (2-step chunks): the drop first, then both branches
+            c = drop_in(c, t)
 
-        if when is None:
-            return fast(c)
-        inside = jnp.any((when > t) & (when < t + fuse))
-        return jax.lax.cond(inside, lambda c: singles(c, t, fuse), fast, c)
+            def fast(c):
+                return _levels_steps(c, k, lam, boundary, fuse)
+
+            def slow(c):
+                return single(_levels_steps(c, k, lam, boundary, 1), t + 1)
+        else:  # packed: a drop inside takes the whole chunk as single steps (one scanned body)
+            def fast(c):
+                return _levels_steps(drop_in(c, t), k, lam, boundary, fuse)
+
+            def slow(c):
+                return singles(c, t, fuse)
+
+        return fast(c) if when is None else jax.lax.cond(inside, slow, fast, c)
 
     # Step indices are carried (not scanned over as arrays): nothing here grows with `steps`.
     # The packed scratch level is not carried between blocks (nor stored by checkpointing).
