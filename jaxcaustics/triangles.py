@@ -21,16 +21,19 @@ old area / new area of that triangle, exact for a piecewise-linear map, and a pi
   right triangle of that area at its centroid: finite, and its flux conserved;
 - what lands past the floor's edge is lost exactly (pixels outside the map are masked).
 
-The per-cell data that decides where a window lies (its origin, as integers, and the corner
-positions relative to it) is materialised once inside a `lax.cond` (`_kernels.materialized`),
-so that every copy XLA makes of the overlaps reads the same bits. The overlaps of all window
-pixels then feed one scatter of whole windows (`_kernels.scatter_add_taps`).
+The per-cell data that decides where a window lies (its origin, as integers, clamped onto the
+map, and the triangles' sides relative to it) is materialised once inside a `lax.cond`
+(`_kernels.materialized`), so that every copy XLA makes of the overlaps reads the same bits.
+Each window pixel's overlaps then feed one flat scatter-add of per-cell values.
 
-Differentiation goes through a `custom_jvp`: the tangent of a pixel's coverage is the motion of
-the triangle's boundary inside the pixel (Reynolds' transport theorem: per edge, the moments
-`∫(1 − t) dt`, `∫ t dt` of the edge's part in the pixel times the normal motion of its two
-ends), linear in the corner tangents, so reverse mode is a gather of the cotangent map and
-elementwise products, not the transpose of the clipping arithmetic.
+Differentiation goes through a `custom_vjp` (reverse mode only; `jax.jvp` / `jacfwd` through
+the triangles are refused by JAX): the derivative of a pixel's coverage is the motion of the
+triangle's boundary inside the pixel (Reynolds' transport theorem: per side, the moments
+`∫(1 − t) dt`, `∫ t dt` of the side's part in the pixel times the normal motion of its two
+ends), so the backward pass gathers the cotangent map once per window pixel, forms three
+cotangent-weighted window sums per side in closed form, and chains them through the
+per-cell geometry (elementwise). It costs about two forward passes (the transpose of the
+former tangent rule, XLA's, cost 12–14×: its fused chain was evaluated once per corner use).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._kernels import cell_corners, materialized, scatter_add_taps
+from ._kernels import cell_corners, materialized, scatter_add
 
 MIN_AREA = 1e-4
 """Smallest triangle area deposited by its exact shape, in pixel² (a smaller one is replaced
@@ -127,10 +130,9 @@ _SLACK = 0.05
 """Pixels kept free in each window (a replaced degenerate triangle may stick out of the cell)."""
 
 
-def _shrunk(px, pz, taps: int):
-    """Each cell's corners `(xs, zs)` (00, 01, 10, 11), shrunk about their centroid where
-    the quadrilateral is wider than `taps − 1 − _SLACK` pixels along x or z."""
-    xs, zs = cell_corners(px), cell_corners(pz)
+def _shrunk(xs, zs, taps: int):
+    """Each cell's corners `(xs, zs)` (00, 01, 10, 11; `cell_corners`), shrunk about their
+    centroid where the quadrilateral is wider than `taps − 1 − _SLACK` pixels along x or z."""
     cx, cz = sum(xs) * 0.25, sum(zs) * 0.25
     lo_x, hi_x = functools.reduce(jnp.minimum, xs), functools.reduce(jnp.maximum, xs)
     lo_z, hi_z = functools.reduce(jnp.minimum, zs), functools.reduce(jnp.maximum, zs)
@@ -161,20 +163,6 @@ def _triangles_of(xs, zs):
     return tuple(out)
 
 
-def _local(px, pz, i0, j0, taps: int):
-    """Each cell's two triangles in window units (`_triangles_of`)."""
-    xs, zs = _shrunk(px, pz, taps)
-    return _triangles_of([x - j0 + 0.5 for x in xs], [z - i0 + 0.5 for z in zs])
-
-
-def _windows(px, pz, taps: int):
-    """Per cell: window origin `(i0, j0)` (int32) and its triangles in window units."""
-    xs, zs = _shrunk(px, pz, taps)
-    j0 = jnp.floor(functools.reduce(jnp.minimum, xs) + 0.5)
-    i0 = jnp.floor(functools.reduce(jnp.minimum, zs) + 0.5)
-    return i0.astype(jnp.int32), j0.astype(jnp.int32), _local(px, pz, i0, j0, taps)
-
-
 _SIDES = ((0, 1), (1, 2), (2, 0))
 
 
@@ -182,31 +170,55 @@ def _area(xv, zv):
     return 0.5 * _cross(xv[1] - xv[0], zv[1] - zv[0], xv[2] - xv[0], zv[2] - zv[0])
 
 
-def _per_axis(local, taps: int, tangents: bool):
-    """What the window pixels' values derive from, per triangle and side: the side clipped
-    to each column (`_columns`, `(1, taps, M, M)`) and, for tangents, its parameter
-    intervals in each column and row (`_interval`); and each triangle's area."""
-    l, k = _grid(taps, local[0][0][0].ndim, local[0][0][0].dtype)
+def _local(xs, zs, i0, j0, taps: int):
+    """Each cell's two triangles in window units (`_triangles_of`) from its corners
+    (`cell_corners`), for window origins `(i0, j0)` (floats)."""
+    xs, zs = _shrunk(xs, zs, taps)
+    return _triangles_of([x - j0 + 0.5 for x in xs], [z - i0 + 0.5 for z in zs])
+
+
+def _origins(xs, zs, taps: int, resolution: int):
+    """Per cell, the window origin `(i0, j0)` (int32): the pixel of the shrunk quadrilateral's
+    lowest corner.
+
+    Where the map is at least `taps` wide it is clamped into `[0, R − taps]`: every window then
+    lies on the map and still holds every map pixel the quadrilateral reaches (it is at most
+    `taps − 1` pixels wide, so past an edge it only reaches the `taps − 1` pixels next to that
+    edge); the pixels the shift brings in have zero overlap.
+    """
+    xs, zs = _shrunk(xs, zs, taps)
     out = []
-    for xv, zv in local:
-        sides = []
-        for a, b in _SIDES:
-            side = _columns(xv[a], zv[a], xv[b], zv[b], k)
-            if tangents:
-                side = side + _interval(xv[a], xv[b] - xv[a], k) + _interval(zv[a], zv[b] - zv[a], l)
-            sides.append(side)
-        out.append((tuple(sides), _area(xv, zv)))
+    for c in (zs, xs):
+        first = jnp.floor(functools.reduce(jnp.minimum, c) + 0.5)
+        if resolution >= taps:  # clamp before the cast (no int32 overflow) and after (NaN)
+            first = jnp.clip(jnp.clip(first, 0, resolution - taps).astype(jnp.int32), 0, resolution - taps)
+        else:
+            first = first.astype(jnp.int32)
+        out.append(first)
     return tuple(out)
 
 
-def _cell_values(axes, flux, taps: int):
-    """Each cell's deposit on its window pixels, `(taps, taps, M, M)` (flux per pixel)."""
-    l, _ = _grid(taps, flux.ndim - 1, flux.dtype)
-    value = 0.0
-    for (sides, area), f in zip(axes, flux):
-        cov = -sum(_rows(side[:4], l) for side in sides)
-        value = value + (f / area) * cov
-    return value
+def _geometry(xs, zs, flux, i0, j0, taps: int):
+    """The six sides of each cell's two triangles (`_SIDES` of `(00, 01, 11)`, then of
+    `(00, 11, 10)`) in window units, six `(xa, za, xb, zb)` of `(M, M)` arrays, and each
+    triangle's density `flux / area`, two `(M, M)`, from the cells' corners `xs, zs`
+    (`cell_corners`) and origins `(i0, j0)` as floats. Smooth in the corners and `flux` (apart
+    from the shrinking and the replacement of degenerate triangles)."""
+    local = _local(xs, zs, i0, j0, taps)
+    sides = tuple((xv[a], zv[a], xv[b], zv[b]) for xv, zv in local for a, b in _SIDES)
+    return sides, tuple(f / _area(xv, zv) for (xv, zv), f in zip(local, flux))
+
+
+def _windows(px, pz, flux, valid, taps: int, resolution: int):
+    """Origins and `_geometry`, materialised in one conditional (every later copy XLA makes
+    of the overlaps reads the same bits)."""
+
+    def prepare(x, z, f):
+        xs, zs = cell_corners(x), cell_corners(z)
+        i0, j0 = _origins(xs, zs, taps, resolution)
+        return (i0, j0) + _geometry(xs, zs, f, i0.astype(x.dtype), j0.astype(x.dtype), taps)
+
+    return materialized(prepare, valid, px, pz, flux)
 
 
 def _interval(a, e, p):
@@ -230,64 +242,104 @@ def _moments(xlo, xhi, zlo, zhi):
     return length - m1, m1
 
 
-def _cell_tangents(local, axes, flux, dlocal, dflux, taps: int):
-    """The tangent of `_cell_values`: `(taps, taps, M, M)`, linear in `dlocal` and `dflux`.
-
-    A pixel's coverage moves with the triangle's boundary inside it (Reynolds):
-    `d area(T ∩ B) = Σ_sides ∫_{side ∩ B} v · (e_z, −e_x) dt` for the side `e = b − a` and
-    the velocity `v = (1 − t) da + t db` of its points.
-    """
-    l, _ = _grid(taps, flux.ndim - 1, flux.dtype)
-    out = 0.0
-    for (xv, zv), (sides, area), (dxv, dzv), f, df in zip(local, axes, dlocal, flux, dflux):
-        cov, dcov = 0.0, 0.0
-        for (a, b), side in zip(_SIDES, sides):
-            cov = cov - _rows(side[:4], l)
-            ex, ez = xv[b] - xv[a], zv[b] - zv[a]
-            m0, m1 = _moments(*side[4:])
-            dcov = dcov + m0 * (ez * dxv[a] - ex * dzv[a]) + m1 * (ez * dxv[b] - ex * dzv[b])
-        darea = jax.jvp(_area, (xv, zv), (dxv, dzv))[1]
-        inv = 1.0 / area
-        out = out + (df * inv - f * inv * inv * darea) * cov + (f * inv) * dcov
-    return out
+def _window_pixels(taps: int):
+    return [(l, k) for l in range(taps) for k in range(taps)]
 
 
-def _masked(values, i0, j0, resolution: int, taps: int):
-    """`values` with the window pixels past the map's edge set to zero."""
-    l, k = (a.astype(jnp.int32) for a in _grid(taps, i0.ndim, jnp.float32))
+def _index(i0, j0, l: int, k: int, resolution: int):
+    r = resolution
+    return jnp.clip(i0 + l, 0, r - 1) * r + jnp.clip(j0 + k, 0, r - 1)
+
+
+def _inside(i0, j0, l: int, k: int, resolution: int, taps: int):
+    """Where window pixel `(l, k)` lies on the map (`None`: everywhere, unless `taps > R`)."""
+    if resolution >= taps:
+        return None
     rows, cols = i0 + l, j0 + k
-    inside = (rows >= 0) & (rows < resolution) & (cols >= 0) & (cols < resolution)
-    return jnp.where(inside, values, 0.0)
+    return (rows >= 0) & (rows < resolution) & (cols >= 0) & (cols < resolution)
 
 
-def _prepared(px, pz, valid, taps: int, tangents: bool):
-    """Windows, triangles and their per-axis data, materialised in one conditional."""
+def _forward(px, pz, flux, valid, resolution: int, taps: int):
+    i0, j0, sides, weights = _windows(px, pz, flux, valid, taps, resolution)
+    r = resolution
+    image = jnp.zeros((r * r,), px.dtype)
+    # One flat scatter-add per window pixel, of contiguous per-cell values: the heavy
+    # elementwise code that computes them stays vectorised over the cells.
+    for l, k in _window_pixels(taps):
+        value = 0.0
+        for s, side in enumerate(sides):
+            value = value - weights[s // 3] * _rows(_columns(*side, float(k)), float(l))
+        inside = _inside(i0, j0, l, k, r, taps)
+        if inside is not None:
+            value = jnp.where(inside, value, 0.0)
+        image = scatter_add(image, _index(i0, j0, l, k, r), value)
+    return image.reshape(r, r), (px, pz, flux, valid, i0, j0, sides, weights)
 
-    def prepare(x, z):
-        i0, j0, local = _windows(x, z, taps)
-        return i0, j0, local, _per_axis(local, taps, tangents)
 
-    return materialized(prepare, valid, px, pz)
+def _backward_sums(gs, sides, taps: int):
+    """Per side, over its cell's window pixels (`gs`: the cotangent there, `{(l, k): (M, M)}`),
+    `(Σ g·edge, Σ g·∫(1 − t) dt, Σ g·∫ t dt)` of the side's part in each pixel."""
+    out = []
+    for xa, za, xb, zb in sides:
+        ex, ez = xb - xa, zb - za
+        edge = m0 = m1 = 0.0
+        for (l, k), g in gs.items():
+            a, b = _moments(*_interval(xa, ex, float(k)), *_interval(za, ez, float(l)))
+            edge = edge + g * _rows(_columns(xa, za, xb, zb, float(k)), float(l))
+            m0 = m0 + g * a
+            m1 = m1 + g * b
+        out.append((edge, m0, m1))
+    return tuple(out)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
 def _splat(px, pz, flux, valid, resolution: int, taps: int):
-    i0, j0, _, axes = _prepared(px, pz, valid, taps, False)
-    values = _masked(_cell_values(axes, flux, taps), i0, j0, resolution, taps)
-    return scatter_add_taps(resolution, i0, j0, values)
+    return _forward(px, pz, flux, valid, resolution, taps)[0]
 
 
-@_splat.defjvp
-def _splat_jvp(resolution, taps, primals, tangents):
-    px, pz, flux, valid = primals
-    dpx, dpz, dflux, _ = tangents
-    i0, j0, local, axes = _prepared(px, pz, valid, taps, True)
+def _splat_fwd(px, pz, flux, valid, resolution, taps):
+    return _forward(px, pz, flux, valid, resolution, taps)
+
+
+def _splat_bwd(resolution, taps, residuals, g):
+    """Reverse mode in closed form. A pixel's value is `Σ_t (flux_t / area_t) · cov_t` with
+    `cov_t = −Σ_{sides of t} edge`; the coverage moves with the triangle's boundary inside the
+    pixel (Reynolds): `d cov_t = Σ_sides ∫_{side ∩ pixel} v · (e_z, −e_x) dt` for the side
+    `e = b − a` and the velocity `v = (1 − t) da + t db` of its points. So the cotangent of a
+    side's ends is `(e_z, −e_x) · density ·` the cotangent-weighted moments `Σ g·∫(1 − t)`,
+    `Σ g·∫ t` over the cell's window, and that of a density is `−Σ g·edge` over its sides:
+    three window sums per side (`_backward_sums`: the cotangent gathered once per window
+    pixel, the sums materialised), then the chain rule through `_geometry` (elementwise).
+    """
+    px, pz, flux, valid, i0, j0, sides, weights = residuals
+    r = resolution
+    g = g.reshape(-1)
+    gs = {}
+    for l, k in _window_pixels(taps):
+        gp = g[_index(i0, j0, l, k, r)]
+        inside = _inside(i0, j0, l, k, r, taps)
+        gs[(l, k)] = gp if inside is None else jnp.where(inside, gp, 0.0)
+    sums = materialized(lambda gs_, s: _backward_sums(gs_, s, taps), valid, gs, sides)
+    ct_sides, ct_weights = [], [0.0, 0.0]
+    for s, ((xa, za, xb, zb), (edge, m0, m1)) in enumerate(zip(sides, sums)):
+        w = weights[s // 3]
+        nx, nz = (zb - za) * w, -(xb - xa) * w
+        ct_sides.append((nx * m0, nz * m0, nx * m1, nz * m1))
+        ct_weights[s // 3] = ct_weights[s // 3] - edge
     origin = (i0.astype(px.dtype), j0.astype(px.dtype))
-    dlocal = jax.jvp(lambda x, z: _local(x, z, *origin, taps), (px, pz), (dpx, dpz))[1]
-    values = _masked(_cell_values(axes, flux, taps), i0, j0, resolution, taps)
-    dvalues = _masked(_cell_tangents(local, axes, flux, dlocal, dflux, taps), i0, j0, resolution, taps)
-    return (scatter_add_taps(resolution, i0, j0, values),
-            scatter_add_taps(resolution, i0, j0, dvalues))
+
+    def chain(xs, zs, f, cts):  # per cell: cotangents of its corners and of its fluxes
+        return jax.vjp(lambda x, z, f_: _geometry(x, z, f_, *origin, taps), xs, zs, f)[1](cts)
+
+    # Materialised per cell before the corners' cotangents are summed onto the lattice
+    # (fused into that sum, XLA CPU evaluated the whole chain once per corner and use).
+    ct_xs, ct_zs, ct_flux = materialized(
+        chain, valid, cell_corners(px), cell_corners(pz), flux, (tuple(ct_sides), tuple(ct_weights)))
+    lattice = jax.vjp(cell_corners, px)[1]
+    return lattice(tuple(ct_xs))[0], lattice(tuple(ct_zs))[0], ct_flux, None
+
+
+_splat.defvjp(_splat_fwd, _splat_bwd)
 
 
 def triangle_splat(px, pz, flux, resolution: int, taps: int, valid=None):

@@ -89,7 +89,7 @@ def test_grads_wrt_heights(case):
     def f(h):
         return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), r, 1, True, "triangles")[0]
 
-    check_grads64(f, (h,), modes=("fwd", "rev"))
+    check_grads64(f, (h,), modes=("rev",))
 
 
 def test_grads_wrt_optics():
@@ -99,7 +99,7 @@ def test_grads_wrt_optics():
     def f(depth, ior, light):
         return caustics._floor_caustics(h, depth, ior, light, r, 1, True, "triangles")[0]
 
-    check_grads64(f, (jnp.asarray(1.0), jnp.asarray(1.333), jnp.array([0.15, -1.0, 0.1])), modes=("fwd", "rev"))
+    check_grads64(f, (jnp.asarray(1.0), jnp.asarray(1.333), jnp.array([0.15, -1.0, 0.1])), modes=("rev",))
 
 
 @pytest.mark.parametrize("name", ["sines_fold"])  # (at 128² → 64² bump_fold is a tie: 1.62 vs 1.55 %)

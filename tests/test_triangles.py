@@ -214,4 +214,4 @@ def test_check_grads(spread):
     m, r = 4, 8
     px, pz, flux = random_cells(m, r, seed=7, spread=spread)
     f = lambda *a: triangle_splat(*a, r, taps_for(m, r))  # noqa: E731
-    check_grads64(f, (px, pz, flux))
+    check_grads64(f, (px, pz, flux), modes=("rev",))  # reverse mode only (custom VJP)
