@@ -33,6 +33,7 @@ import numpy as np
 
 from . import grid
 from ._kernels import cell_area, cell_corners, cell_mean, materialized
+from ._refine import refine as refine_heights
 from ._splat import splat_cells
 from .footprint import box_splat
 from .triangles import triangle_areas, triangle_splat
@@ -173,7 +174,8 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
 
 
-def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel, method="box"):
+def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel, method="box", refine=1):
+    height = refine_heights(height, refine)
     core = lambda i: _floor_map(height, depth, i, light_dir, resolution, samples, fresnel, method)  # noqa: E731
     if jnp.ndim(ior) == 0:
         return core(ior)
@@ -182,11 +184,11 @@ def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel,
 
 
 _floor_caustics_jit = jax.jit(
-    _floor_caustics, static_argnames=("resolution", "samples", "fresnel", "method")
+    _floor_caustics, static_argnames=("resolution", "samples", "fresnel", "method", "refine")
 )
 
 
-def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel):
+def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel, refine=1):
     """Check arguments before any work; return arrays in a common float dtype and statics."""
     height = as_float_array("height", height, ndim=2)
     check_square_field("height", height)
@@ -196,9 +198,10 @@ def _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel
     check_lit_surface(height, depth, light_dir)
     check_bool("fresnel", fresnel)
     check_choice("method", method, METHODS)
+    refine = check_int("refine", refine, minimum=1)
     n = height.shape[0]
     resolution = check_grid_size("resolution", n if resolution is None else resolution)
-    samples = check_int("samples", default_samples(n, resolution, method) if samples is None else samples,
+    samples = check_int("samples", default_samples(n * refine, resolution, method) if samples is None else samples,
                         minimum=1)
     dtype = height.dtype
     return (
@@ -221,6 +224,7 @@ def floor_caustics(
     fresnel: bool = True,
     samples: int | None = None,
     method: str = "box",
+    refine: int = 1,
 ):
     """Caustics that the water throws on a flat pool floor (the paper's area-ratio method).
 
@@ -234,16 +238,21 @@ def floor_caustics(
     - `fresnel`: static; include Fresnel transmittance (relative to flat water's).
     - `samples`: static subdivisions per water-cell side; default `default_samples(N, R,
       method)` (more: finer footprints, slower).
-    - `method`: static, `"box"` (default; exact-area rectangles) or `"points"` (tent-splatted
-      quadrature points); see the module docstring.
+    - `method`: static, `"box"` (default; exact-area rectangles), `"triangles"` (each cell's two
+      refracted triangles, exact overlaps; reverse-mode differentiable only) or `"points"`
+      (tent-splatted quadrature points); see the module docstring.
+    - `refine`: static integer ≥ 1; first resample the heights on the `(refine·N)²` grid by
+      their cubic B-spline interpolant (mirrored at the pool edge: the smooth surface the
+      samples stand for, `jaxcaustics._refine`), so that footprints follow the curvature
+      between samples. Costs about what `refine·N` water costs.
 
     **Returns:** `(R, R)` floor irradiance relative to what flat water gives a lit point
     (flat water → exactly 1.0, 0 where no light arrives), or `(R, R, 3)` for a 3-vector `ior`.
     Differentiable in `height`, `depth`, `ior` and `light_dir`; vmap-able over heights.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel)
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel, refine)
     return _floor_caustics_jit(
-        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine
     )[0]
 
 
@@ -257,6 +266,7 @@ def floor_flux(
     fresnel: bool = True,
     samples: int | None = None,
     method: str = "box",
+    refine: int = 1,
 ):
     """The flux budget of `floor_caustics` (same arguments).
 
@@ -265,8 +275,8 @@ def floor_flux(
     vertical light without Fresnel), and what lands on the floor square. `entering − landed`
     left the floor square or never reached the floor. Per channel for a 3-vector `ior`.
     """
-    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel)
+    args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel, refine)
     _, entering, landed = _floor_caustics_jit(
-        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine
     )
     return entering, landed
