@@ -1,7 +1,8 @@
 """`jaxcaustics bench caustics`: run time against error of `floor_caustics`.
 
 For water `N` and map `R` (and each method option: the splat `method` where the library has
-several, `samples` at its default, and twice it at N = 256), the table gives the median time per call
+several, `samples` at its default, twice it at N = 256, and `refine=2`, the heights' cubic
+B-spline refinement, for `box` and `triangles` at half the largest N), the table gives the median time per call
 after jit (float32, 2 CPU cores here), compile times apart, the reverse-mode gradient (with
 respect to the heights, of `sum(map²)`) as a multiple of the forward call, and the caustic
 error `‖a − b‖ / ‖b − 1‖` (plain relative L2 `‖a − b‖ / ‖b‖` beside it) against the exact
@@ -245,24 +246,27 @@ def main(args) -> int:
 
     rows = []
     methods = caustics.METHODS
-    header = (f"{'method':>7} {'N':>4} {'R':>5} {'S':>3} {'fwd ms':>8} {'grad×':>6} {'cmp fwd s':>9} "
+    header = (f"{'method':>9} {'N':>4} {'R':>5} {'S':>3} {'f':>2} {'fwd ms':>8} {'grad×':>6} {'cmp fwd s':>9} "
               f"{'cmp grad s':>10} {'caustic err':>11} {'rel L2':>8} {'ref noise':>9}")
     print(header)
     for method in methods:
         for n in ns:
             for r in rs:
                 s0 = caustics.default_samples(n, r, method)
-                options = ((s0, True),) if quick or n != 256 else ((s0, True), (2 * s0, False))
-                for s, is_default in options:
-                    kw = dict(resolution=r, samples=s, method=method)
+                options = ((s0, True, 1),) if quick or n != 256 else ((s0, True, 1), (2 * s0, False, 1))
+                if n == max(ns) // 2 and method != "points":  # the heights' cubic refinement
+                    options += ((s0, False, 2),)
+                for s, is_default, refine in options:
+                    kw = dict(resolution=r, samples=s, method=method, refine=refine)
                     fwd = jax.jit(lambda h, kw=kw: caustics.floor_caustics(h, **kw))
                     h0 = heights[n]["sines_fold"]
                     c_fwd = _compile(fwd, h0)
                     t_fwd, reps = _timeit(fwd, h0, budget)
-                    row = dict(method=method, n=n, r=r, samples=s, default=is_default,
-                               option=f"{method} S={'default' if is_default else '2×default'}",
+                    label = "refine=2" if refine > 1 else f"S={'default' if s == s0 else '2×default'}"
+                    row = dict(method=method, n=n, r=r, samples=s, refine=refine, default=is_default,
+                               option=f"{method} {label}",
                                time_s=t_fwd, reps=reps, compile_s=c_fwd)
-                    if is_default:
+                    if is_default or refine > 1:
                         grad = jax.jit(jax.grad(lambda h, kw=kw: jnp.sum(caustics.floor_caustics(h, **kw) ** 2)))
                         row["compile_grad_s"] = _compile(grad, h0)
                         t_grad, _ = _timeit(grad, h0, budget)
@@ -289,7 +293,7 @@ def main(args) -> int:
                     rows.append(row)
                     g = f"{row['grad_multiple']:6.2f}" if "grad_multiple" in row else f"{'':>6}"
                     cg = f"{row['compile_grad_s']:10.2f}" if "compile_grad_s" in row else f"{'':>10}"
-                    print(f"{row['method']:>7} {n:4d} {r:5d} {s:3d} {1e3 * t_fwd:8.2f} {g} {c_fwd:9.2f} {cg} "
+                    print(f"{row['method']:>9} {n:4d} {r:5d} {s:3d} {refine:2d} {1e3 * t_fwd:8.2f} {g} {c_fwd:9.2f} {cg} "
                           f"{100 * row['caustic_error']:10.2f}% {100 * row['relative_error']:7.3f}% "
                           f"{100 * ref_noise[r]:8.2f}%", flush=True)
 
