@@ -21,6 +21,12 @@ Two ways to deposit a footprint's flux (the static `method`):
   splatted bilinearly (tent filter). Cheaper per point, but the point lattice aliases against
   the pixels where footprints are stretched; flat water is exactly 1.0 only when `N·samples`
   is a multiple of `R`. Splat weights past the floor's edge are folded back onto the edge pixel.
+- `"triangles"`: each cell's two refracted triangles with their exact pixel-box overlaps
+  (`jaxcaustics.triangles`): right where footprints shear or fold; reverse mode only.
+
+`refine=f` first resamples the heights on the `(f·N)²` grid by their cubic B-spline interpolant
+(`jaxcaustics._refine`), so that footprints follow the curvature between the samples (reverse
+mode only for `f > 1`).
 """
 
 from __future__ import annotations
