@@ -24,6 +24,7 @@ from ._solve import blur, blur_matrix, make_solver, solve
 from .losses import residual as image_residual, saturate
 from .model import render_drops
 from .params import constrain
+from .reseed import reseed
 from .targets import resample
 
 
@@ -189,6 +190,22 @@ def stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarra
     return b @ t @ b.T
 
 
+def wants_reseed(p, k: int, loss: float) -> bool:
+    """Whether problem `p`'s stage `k`, at `loss`, re-seeds its best solution
+    (`inverse.reseed`): every coarse stage; the last only when its loss is above
+    `p.success_error²` times flat water's (a fit that would not be "successful")."""
+    if not p.reseed:
+        return False
+    if k < len(p.schedule) - 1:
+        return True
+    return bool(loss > p.success_error**2 * p.run.flat_loss(k))
+
+
+def _best(outs) -> int:
+    """Index of the lowest finite loss among `Stages` outcome dicts."""
+    return int(np.argmin([o["loss"] if np.isfinite(o["loss"]) else np.inf for o in outs]))
+
+
 def solve_each(problems):
     """`descend`'s solve, one start at a time through each problem's compiled stage."""
 
@@ -248,6 +265,13 @@ def descend(problems, zs, first, solve) -> list:
                         done[b] = True
                         bar.update(len(zs[b]) - j - 1)
                 bar.set_postfix(stage=k, loss=f"{min(o['loss'] for o in outs[todo[0]]):.3e}")
+            for b in range(count):
+                o = outs[b][_best(outs[b])]
+                if wants_reseed(problems[b], k, o["loss"]):
+                    better = reseed(problems[b], k, o["z"], o["loss"],
+                                    lambda z, b=b: solve(k, [(b, z)])[0], problems[b].verbose)
+                    if better is not None:
+                        outs[b].append(better)
             stage_seconds.append(time.perf_counter() - t_stage)
             for b, p in enumerate(problems):
                 losses = np.asarray([o["loss"] for o in outs[b]])
@@ -277,7 +301,7 @@ def descend(problems, zs, first, solve) -> list:
         bar.close()
     out = []
     for b in range(count):
-        o = outs[b][0]  # the last stage refines one start
+        o = outs[b][_best(outs[b])]  # the last stage refines one start (or its re-seed)
         out.append({"z": o["z"], "image": o["image"], "status": o["status"],
                     "history": np.concatenate(histories[b]), "stage_ends": tuple(stage_ends[b]),
                     "steps": total_steps[b], "start_losses": start_losses[b],

@@ -194,15 +194,18 @@ def pool_cases(count: int, quick: bool) -> list:
     return cases
 
 
-def run_pools(out: str, count: int, quick: bool, warm: int = 2) -> dict:
+def run_pools(out: str, count: int, quick: bool, warm: int = 2, cases=None) -> dict:
     """Fit every pool case with the defaults (its drop count given); the first `warm` cases are
     fitted twice in this process (their second run reuses the compiled programs: warm time;
-    first minus warm ≈ compile). Failure pictures go to `<out>/pool_fail_<k>.png`."""
+    first minus warm ≈ compile). Failure pictures go to `<out>/pool_fail_<k>.png`. `cases`:
+    the indices to fit (default all `count`)."""
     import inverse as inv
     from inverse.plot import write_drop_summary
 
     rows = []
     for k, (true, n, steps, source) in enumerate(pool_cases(count, quick)):
+        if cases is not None and k not in cases:
+            continue
         target = pool_target(true, n, steps, source)
         fit = inv.fit_drops(target, true.shape[0], steps=steps, seed=k)
         rec = pool_recovery(true, fit.theta)

@@ -361,6 +361,7 @@ def fit_drops(
     progress: bool = False,
     max_drops: int = 8,
     auto_factor: float = AUTO_FACTOR,
+    reseed: bool = True,
 ) -> DropFit:
     """Fit droplets so that `floor_caustics(simulate(…))` reproduces `target`.
 
@@ -406,6 +407,9 @@ def fit_drops(
     - `callback`: called after each stage with a dict (`stage`, `resolution`, `sigma`,
       `factor`, `losses`, `loss`, `steps`, `seconds`, `image`); `verbose` prints the same;
       `progress` shows a tqdm bar (one tick per start and stage) with the current loss.
+    - `reseed`: after the coarse stages, and after the last one when it is not matched, try
+      every drop with its sign flipped or strength rescaled at shifted fall times (one
+      batched forward pass, `inverse.reseed`) and solve again from the best (default `True`).
 
     **Returns:** a `DropFit`.
     """
@@ -416,7 +420,7 @@ def fit_drops(
                bounds=bounds, max_steps=max_steps, rtol=rtol, atol=atol, seed=seed,
                callback=callback, verbose=verbose, dtype=dtype, success_error=success_error,
                saturation=saturation, progress=progress, max_drops=max_drops,
-               auto_factor=auto_factor)
+               auto_factor=auto_factor, reseed=reseed)
     count_losses, first = (), 0
     if p.auto:
         zs, count_losses = _auto_count(p)
@@ -470,12 +474,13 @@ class _Setup:
     k_cols: int
     dtype: object
     run: Stages
+    reseed: bool = True
 
 
 def _setup(target, n_drops, *, steps, size, resolution, water, optics, init, solver, starts,
            fit_time, brightness_independent, schedule, bounds, max_steps, rtol, atol, seed,
            callback, verbose, dtype, success_error, saturation, progress, max_drops,
-           auto_factor) -> _Setup:
+           auto_factor, reseed=True) -> _Setup:
     """Check every argument of `fit_drops` (before any work) and build the stage data."""
     auto = isinstance(n_drops, str)
     if auto:
@@ -496,6 +501,7 @@ def _setup(target, n_drops, *, steps, size, resolution, water, optics, init, sol
     brightness_independent = check_bool("brightness_independent", brightness_independent)
     verbose = check_bool("verbose", verbose)
     progress = check_bool("progress", progress)
+    reseed = check_bool("reseed", reseed)
     check_callable("callback", callback)
     water = jc.WaterParams() if water is None else water
     optics = Optics() if optics is None else optics
@@ -533,7 +539,7 @@ def _setup(target, n_drops, *, steps, size, resolution, water, optics, init, sol
     return _Setup(target, n_drops, auto, steps, n, schedule, water, optics, bounds, init, solver,
                   starts, fit_time, brightness_independent, success_error, max_drops,
                   auto_factor, callback, verbose, progress, np.random.default_rng(seed),
-                  5 if fit_time else 4, dtype, run)
+                  5 if fit_time else 4, dtype, run, reseed)
 
 
 def _starts(p: _Setup) -> list:
