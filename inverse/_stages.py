@@ -169,17 +169,64 @@ class Stages:
         self.optics, self.bounds = optics, bounds
         self.level = jnp.asarray(level, dtype)
         self.dtype = dtype
+        self._ready = {}  # (program, stage) → future of its background compile (`prefetch`)
+
+    def _args(self, k, z, mask):
+        s = self.stages[k]
+        return (jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"],
+                s["blur"], s["water"], self.optics, self.bounds, self.level, s["floor"],
+                s["solver"], s["config"])
+
+    def _candidate_args(self, k, zs, mask):
+        s = self.stages[k]
+        return (jnp.asarray(zs, self.dtype), jnp.asarray(mask, self.dtype), s["target"],
+                s["blur"], s["water"], self.optics, self.bounds, self.level, s["config"])
+
+    def prefetch(self, m: int, columns: int, reseed: bool = True) -> None:
+        """Trace, lower and compile (or load from the persistent cache) the programs a fit of
+        `m` drops (`columns` 4 or 5) will call, in a background thread, in the order it calls
+        them: each stage's solve, and the coarse stages' re-seed (`inverse.reseed`). The
+        fit's own work (starts, earlier stages' solves) runs meanwhile: XLA releases Python
+        while it computes, so tracing a later stage overlaps it. A call waits for its own
+        program; a failed background compile is simply done again (and raises) there."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .reseed import candidate_count, candidate_losses
+
+        if m == 0:
+            return
+        pool = ThreadPoolExecutor(1, thread_name_prefix="inverse-prefetch")
+        z, mask = np.zeros((m, columns)), np.ones(m)
+        zs = np.zeros((candidate_count(m, columns), m, columns))
+        last = len(self.stages) - 1
+        for k in range(len(self.stages)):
+            self._ready[("solve", k)] = pool.submit(
+                lambda k=k: fit_stage.lower(*self._args(k, z, mask)).compile())
+            if reseed and k < last:
+                self._ready[("reseed", k)] = pool.submit(
+                    lambda k=k: candidate_losses.lower(*self._candidate_args(k, zs, mask))
+                    .compile())
+        pool.shutdown(wait=False)
+
+    def _wait(self, key) -> None:
+        future = self._ready.pop(key, None)
+        if future is not None:
+            future.exception()  # waits; a failed compile is done again (and raises) by the caller
+
+    def losses(self, k, zs, mask) -> np.ndarray:
+        """`(C,)` stage-`k` losses of the `(C, M, K)` unconstrained candidates `zs`."""
+        from .reseed import candidate_losses
+
+        self._wait(("reseed", k))
+        return np.asarray(candidate_losses(*self._candidate_args(k, zs, mask)), np.float64)
 
     def flat_loss(self, k) -> float:
         t = self.stages[k]["target_np"]
         return float(np.mean((t / t.mean() - 1) ** 2))
 
     def __call__(self, k, z, mask) -> dict:
-        s = self.stages[k]
-        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(
-            jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"], s["blur"],
-            s["water"], self.optics, self.bounds, self.level, s["floor"], s["solver"],
-            s["config"]))
+        self._wait(("solve", k))
+        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(*self._args(k, z, mask)))
         return {"z": np.asarray(z), "status": int(st), "steps": int(ks),
                 "history": np.asarray(hist), "loss": float(loss), "image": np.asarray(img)}
 

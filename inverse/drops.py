@@ -431,6 +431,7 @@ def fit_drops(
                        [], (), 0, started, np.zeros(1), str(p.solver), count_losses, (),
                        p.schedule, ())
     if not p.auto:
+        p.run.prefetch(p.n_drops, p.k_cols, p.reseed)  # compiles while the starts are made
         zs = _starts(p)
     out = descend([p], [zs], first, solve_each([p]))[0]
     return finish(p, out, started, count_losses)

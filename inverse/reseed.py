@@ -24,8 +24,11 @@ RESEED_SHIFTS = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)
 travel about one cell per update at the paper's coupling). On the hard pools a wrong-sign
 drop sat one radius later than the true one; the solve refines between the shifts)."""
 
-RESEED_SCALES = ((-1.0, 0.5), (-1.0, 1.0), (-1.0, 2.0), (1.0, 0.5), (1.0, 2.0))
-"""`(sign factor, strength factor)` of the candidates; each at every `RESEED_SHIFTS`."""
+RESEED_FLIPS = (0.5, 1.0, 2.0)
+"""Strength factors of the sign-flipped candidates, each at every `RESEED_SHIFTS`."""
+
+RESEED_SCALES = (0.5, 2.0)
+"""Strength factors of the same-sign candidates (at the fitted fall time)."""
 
 RESEED_GAIN = 0.02
 """A candidate is tried only when it lowers the stage loss by at least this fraction of the
@@ -54,25 +57,32 @@ candidate_losses = eqx.filter_jit(_candidate_losses)
 """`_candidate_losses` compiled (one program per stage shape and candidate count)."""
 
 
+def candidate_count(m: int, columns: int) -> int:
+    """`C` of `candidates` for `m` drops with `columns` (4, or 5 with fall times)."""
+    shifts = len(RESEED_SHIFTS) if columns == 5 else 1
+    return m * (len(RESEED_FLIPS) * shifts + len(RESEED_SCALES))
+
+
 def candidates(theta: np.ndarray, n: int, steps: int, bounds) -> tuple[np.ndarray, np.ndarray]:
     """Per-drop alternatives of the physical `θ` `(M, K)` (`n`² water, `steps` updates):
-    `(C, M, K)` candidates, each `θ` with one drop changed, and `(C,)` the drop changed.
-    `C = M · len(RESEED_SCALES) · len(RESEED_SHIFTS)` (shifts only where fall times are
-    fitted, `K = 5`: else one per scale)."""
+    `(C, M, K)` candidates, each `θ` with one drop changed, and `(C,)` the drop changed:
+    per drop its sign flipped (`RESEED_FLIPS` × `RESEED_SHIFTS`; shifts only where fall times
+    are fitted, `K = 5`) and its strength rescaled (`RESEED_SCALES`)."""
     m, kc = theta.shape
     shifts = RESEED_SHIFTS if kc == 5 else (0.0,)
+    options = ([(-f, sh) for f in RESEED_FLIPS for sh in shifts]
+               + [(f, 0.0) for f in RESEED_SCALES])
     lo, hi = (float(v) for v in np.asarray(bounds.strength))
     out, who = [], []
     for j in range(m):
         cells = theta[j, 2] * n / 2.0
-        for sign, scale in RESEED_SCALES:
-            for shift in shifts:
-                t = theta.copy()
-                t[j, 3] = np.clip(sign * scale * theta[j, 3], 0.95 * lo, 0.95 * hi)
-                if kc == 5:
-                    t[j, 4] = np.clip(theta[j, 4] + shift * cells, 0.0, max(steps - 1, 0))
-                out.append(t)
-                who.append(j)
+        for scale, shift in options:
+            t = theta.copy()
+            t[j, 3] = np.clip(scale * theta[j, 3], 0.95 * lo, 0.95 * hi)
+            if kc == 5:
+                t[j, 4] = np.clip(theta[j, 4] + shift * cells, 0.0, max(steps - 1, 0))
+            out.append(t)
+            who.append(j)
     return np.asarray(out), np.asarray(who)
 
 
@@ -81,8 +91,6 @@ def reseed(p, k: int, z: np.ndarray, loss: float, solve_one, verbose: bool = Fal
     loss `loss`) and solve again (`solve_one(z)` → a `Stages` outcome dict); **returns** the
     best outcome dict found, or `None` when nothing lowered the loss."""
     run, bounds, steps = p.run, p.bounds, p.steps
-    s = run.stages[k]
-    config = s["config"]
     best = None
     for round_ in range(RESEED_ROUNDS):
         theta = np.asarray(constrain(jnp.asarray(z), bounds, steps), np.float64)
@@ -91,10 +99,7 @@ def reseed(p, k: int, z: np.ndarray, loss: float, solve_one, verbose: bool = Fal
         cands, who = candidates(theta, p.n, steps, bounds)
         zc = np.asarray(unconstrain(jnp.asarray(cands.reshape(-1, theta.shape[1])), bounds,
                                     steps)).reshape(cands.shape)
-        mask = jnp.ones(theta.shape[0], run.dtype)
-        losses = np.asarray(candidate_losses(
-            jnp.asarray(zc, run.dtype), mask, s["target"], s["blur"], s["water"], run.optics,
-            run.bounds, run.level, config), np.float64)
+        losses = run.losses(k, zc, np.ones(theta.shape[0]))
         losses = np.where(np.isfinite(losses), losses, np.inf)
         # per drop: its best candidate, kept where it lowers the loss enough
         picks = []

@@ -127,7 +127,7 @@ def test_fall_times_recovered(pool_fit):
     # fit_time=False pins every drop to step 0: (M, 4) rows, and even from the fitted centres,
     # radii and strengths it cannot match this pool
     pinned = inv.fit_drops(fit.target, 2, steps=SMALL_STEPS, starts=1, fit_time=False,
-                           init=fit.theta[:, :4], schedule=((SMALL_N, 0.0),))
+                           init=fit.theta[:, :4], schedule=((SMALL_N, 0.0),), reseed=False)
     assert pinned.theta.shape == (2, 4) and pinned.fall_time is None
     assert pinned.loss > 10 * fit.loss and not pinned.successful
 
@@ -160,6 +160,27 @@ def test_unreachable_target_is_not_successful():
     assert fit.caustic_error >= fit.success_error
     assert fit.result in ("not_matched", "max_steps_reached")
     assert fit.to_json()["result"] == fit.result
+
+
+def test_reseed_flips_a_drop_out_of_the_wrong_sign_minimum():
+    # the hard pools' failure in small: a drop started as a dent a few updates late (the
+    # bump's look-alike) stays a dent; the re-seed flips it (one batched forward pass over
+    # flipped/rescaled candidates) and the solve from there recovers it
+    n, steps = 48, 30
+    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0]])
+    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
+    target = inv.synthetic_target(drops, n, steps)
+    start = true.copy()
+    start[1, 3], start[1, 4] = -0.02, 14.0
+    opts = dict(steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    stuck = inv.fit_drops(target, 2, reseed=False, **opts)
+    assert stuck.result == "not_matched" and stuck.theta[1, 3] < 0, stuck.theta
+    fit = inv.fit_drops(target, 2, **opts)  # same programs, and the candidates' one
+    assert fit.successful, (fit.result, fit.caustic_error)
+    got = _matched(true, fit.theta)
+    np.testing.assert_allclose(got[:, 3], true[:, 3], rtol=0.05)
+    np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 0.5)
+    assert fit.loss < 1e-2 * stuck.loss
 
 
 def test_saturated_png_target_is_fitted_with_the_clip(pool_fit):
