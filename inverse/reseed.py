@@ -19,7 +19,7 @@ import numpy as np
 from .losses import residual as image_residual
 from .params import constrain, unconstrain
 
-RESEED_SHIFTS = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)
+RESEED_SHIFTS = (-1.5, -1.25, -1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
 """Fall-time shifts of a re-seeded drop, in units of its radius in water cells (the rings
 travel about one cell per update at the paper's coupling). On the hard pools a wrong-sign
 drop sat one radius later than the true one; the solve refines between the shifts)."""
