@@ -268,7 +268,9 @@ def descend(problems, zs, first, solve) -> list:
     `zs[b]` are problem `b`'s starts (unconstrained `(M, K)` arrays); `solve(k, items)` solves
     stage `k` from each `(b, z)` of `items` and returns their outcome dicts (`Stages`), in
     order. Every stage tries the starts in order, a problem's remaining starts skipped once
-    one reaches `COARSE_ACCEPT` of flat water's loss; the last stage refines the best.
+    one reaches `COARSE_ACCEPT` of flat water's loss; the best of a stage is re-seeded where
+    `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start);
+    the last stage refines the best.
 
     `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,
     `callback`, `verbose`, `progress`).

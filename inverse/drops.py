@@ -70,7 +70,8 @@ class DropFit:
     - `iterations`: solver steps, all stages (of the chosen start); `wall_time`: seconds.
     - `image`, `target`: `(R, R)` fitted caustic (clipped like the target where the target
       was saturated) and the prepared target (mean 1).
-    - `start_losses`: per start, the loss after the coarse stages (the best is kept).
+    - `start_losses`: per start, the loss after the coarse stages (the best is kept), then
+      that of the re-seeded best start where the re-seed lowered it (`inverse.reseed`).
     - `count_losses`: with `n_drops="auto"`, the coarse loss with `0, 1, 2, …` accepted
       drops, then that of the last candidate refused (if any).
     - `stage_seconds`: wall time of each stage (the first call of a shape includes compiling).
