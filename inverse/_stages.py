@@ -24,6 +24,7 @@ from ._solve import blur, blur_matrix, make_solver, solve
 from .losses import residual as image_residual, saturate
 from .model import render_drops
 from .params import constrain
+from .reseed import reseed
 from .targets import resample
 
 
@@ -168,17 +169,64 @@ class Stages:
         self.optics, self.bounds = optics, bounds
         self.level = jnp.asarray(level, dtype)
         self.dtype = dtype
+        self._ready = {}  # (program, stage) → future of its background compile (`prefetch`)
+
+    def _args(self, k, z, mask):
+        s = self.stages[k]
+        return (jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"],
+                s["blur"], s["water"], self.optics, self.bounds, self.level, s["floor"],
+                s["solver"], s["config"])
+
+    def _candidate_args(self, k, zs, mask):
+        s = self.stages[k]
+        return (jnp.asarray(zs, self.dtype), jnp.asarray(mask, self.dtype), s["target"],
+                s["blur"], s["water"], self.optics, self.bounds, self.level, s["config"])
+
+    def prefetch(self, m: int, columns: int, reseed: bool = True) -> None:
+        """Trace, lower and compile (or load from the persistent cache) the programs a fit of
+        `m` drops (`columns` 4 or 5) will call, in a background thread, in the order it calls
+        them: each stage's solve, and the coarse stages' re-seed (`inverse.reseed`). The
+        fit's own work (starts, earlier stages' solves) runs meanwhile: XLA releases Python
+        while it computes, so tracing a later stage overlaps it. A call waits for its own
+        program; a failed background compile is simply done again (and raises) there."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .reseed import candidate_count, candidate_losses
+
+        if m == 0:
+            return
+        pool = ThreadPoolExecutor(1, thread_name_prefix="inverse-prefetch")
+        z, mask = np.zeros((m, columns)), np.ones(m)
+        zs = np.zeros((candidate_count(m, columns), m, columns))
+        last = len(self.stages) - 1
+        for k in range(len(self.stages)):
+            self._ready[("solve", k)] = pool.submit(
+                lambda k=k: fit_stage.lower(*self._args(k, z, mask)).compile())
+            if reseed and k < last:
+                self._ready[("reseed", k)] = pool.submit(
+                    lambda k=k: candidate_losses.lower(*self._candidate_args(k, zs, mask))
+                    .compile())
+        pool.shutdown(wait=False)
+
+    def _wait(self, key) -> None:
+        future = self._ready.pop(key, None)
+        if future is not None:
+            future.exception()  # waits; a failed compile is done again (and raises) by the caller
+
+    def losses(self, k, zs, mask) -> np.ndarray:
+        """`(C,)` stage-`k` losses of the `(C, M, K)` unconstrained candidates `zs`."""
+        from .reseed import candidate_losses
+
+        self._wait(("reseed", k))
+        return np.asarray(candidate_losses(*self._candidate_args(k, zs, mask)), np.float64)
 
     def flat_loss(self, k) -> float:
         t = self.stages[k]["target_np"]
         return float(np.mean((t / t.mean() - 1) ** 2))
 
     def __call__(self, k, z, mask) -> dict:
-        s = self.stages[k]
-        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(
-            jnp.asarray(z, self.dtype), jnp.asarray(mask, self.dtype), s["target"], s["blur"],
-            s["water"], self.optics, self.bounds, self.level, s["floor"], s["solver"],
-            s["config"]))
+        self._wait(("solve", k))
+        z, st, ks, hist, loss, img = jax.block_until_ready(fit_stage(*self._args(k, z, mask)))
         return {"z": np.asarray(z), "status": int(st), "steps": int(ks),
                 "history": np.asarray(hist), "loss": float(loss), "image": np.asarray(img)}
 
@@ -187,6 +235,22 @@ def stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarra
     t = resample(target, resolution)
     b = np.asarray(blur_matrix(resolution, sigma, jnp.float32), np.float64)
     return b @ t @ b.T
+
+
+def wants_reseed(p, k: int, loss: float) -> bool:
+    """Whether problem `p`'s stage `k`, at `loss`, re-seeds its best solution
+    (`inverse.reseed`): every coarse stage; the last only when its loss is above
+    `p.success_error²` times flat water's (a fit that would not be "successful")."""
+    if not p.reseed:
+        return False
+    if k < len(p.schedule) - 1:
+        return True
+    return bool(loss > p.success_error**2 * p.run.flat_loss(k))
+
+
+def _best(outs) -> int:
+    """Index of the lowest finite loss among `Stages` outcome dicts."""
+    return int(np.argmin([o["loss"] if np.isfinite(o["loss"]) else np.inf for o in outs]))
 
 
 def solve_each(problems):
@@ -204,7 +268,9 @@ def descend(problems, zs, first, solve) -> list:
     `zs[b]` are problem `b`'s starts (unconstrained `(M, K)` arrays); `solve(k, items)` solves
     stage `k` from each `(b, z)` of `items` and returns their outcome dicts (`Stages`), in
     order. Every stage tries the starts in order, a problem's remaining starts skipped once
-    one reaches `COARSE_ACCEPT` of flat water's loss; the last stage refines the best.
+    one reaches `COARSE_ACCEPT` of flat water's loss; the best of a stage is re-seeded where
+    `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start);
+    the last stage refines the best.
 
     `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,
     `callback`, `verbose`, `progress`).
@@ -248,6 +314,13 @@ def descend(problems, zs, first, solve) -> list:
                         done[b] = True
                         bar.update(len(zs[b]) - j - 1)
                 bar.set_postfix(stage=k, loss=f"{min(o['loss'] for o in outs[todo[0]]):.3e}")
+            for b in range(count):
+                o = outs[b][_best(outs[b])]
+                if wants_reseed(problems[b], k, o["loss"]):
+                    better = reseed(problems[b], k, o["z"], o["loss"],
+                                    lambda z, b=b: solve(k, [(b, z)])[0], problems[b].verbose)
+                    if better is not None:
+                        outs[b].append(better)
             stage_seconds.append(time.perf_counter() - t_stage)
             for b, p in enumerate(problems):
                 losses = np.asarray([o["loss"] for o in outs[b]])
@@ -277,7 +350,7 @@ def descend(problems, zs, first, solve) -> list:
         bar.close()
     out = []
     for b in range(count):
-        o = outs[b][0]  # the last stage refines one start
+        o = outs[b][_best(outs[b])]  # the last stage refines one start (or its re-seed)
         out.append({"z": o["z"], "image": o["image"], "status": o["status"],
                     "history": np.concatenate(histories[b]), "stage_ends": tuple(stage_ends[b]),
                     "steps": total_steps[b], "start_losses": start_losses[b],
