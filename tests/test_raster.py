@@ -9,6 +9,30 @@ import pytest
 
 import render
 
+# Every distinct (shapes, dtypes, image size, method, budgets) is a new XLA program of seconds
+# of CPU: the coverage and `rasterize_clip` tests share one image size and pad their triangle
+# lists to one vertex and face count (with triangles right of the screen, which cover nothing).
+W = H = 32
+VP, FP = 84, 128  # padded vertex and face counts (the largest mesh here: 81 vertices, 128 faces)
+
+
+def _pad(clip, faces):
+    """`clip` `(V, 4)`, `faces` `(F, 3)` padded to `(VP, 4)`, `(FP, 3)` int32: the extra faces are
+    one triangle at x/w ∈ [3, 4] (off-screen, in front of the near plane), so coverage, the
+    original faces' ids, clipping and overflow are unchanged."""
+    clip, faces = np.asarray(clip), np.asarray(faces, np.int32)
+    assert len(clip) <= VP - 3 and len(faces) <= FP
+    off = np.array([[3, 0, 0, 1], [4, 0, 0, 1], [3, 0.5, 0, 1]], clip.dtype)
+    clip = np.concatenate([clip, np.broadcast_to(off[0], (VP - 3 - len(clip), 4)), off]).astype(clip.dtype)
+    faces = np.concatenate([faces, np.tile(np.arange(VP - 3, VP, dtype=np.int32), (FP - len(faces), 1))])
+    return clip, faces
+
+
+def _raster_clip(clip, faces, width=W, height=H, method="spans", **kw):
+    """`render.rasterize_clip` on the padded triangle list (`method` always passed: jit's cache
+    tells a default from the same value passed)."""
+    return render.rasterize_clip(*_pad(clip, faces), width=width, height=height, method=method, **kw)
+
 
 def _pixel_clip(xy, z=0.0, width=32, height=32):
     """Clip coordinates (w = 1) of points given in pixel coordinates (px, py)."""
@@ -25,10 +49,14 @@ def _centres(width, height):
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
-def _coverage_count(clip, faces, *, width, height):
-    """How many triangles cover each pixel (each triangle rasterised alone): `(H, W)`."""
+def _coverage_count_padded(clip, faces, *, width, height):
     one = lambda f: render.rasterize_clip(clip, f[None], width=width, height=height).covered
     return jnp.sum(jax.vmap(one)(faces), axis=0)
+
+
+def _coverage_count(clip, faces, *, width=W, height=H):
+    """How many triangles cover each pixel (each triangle rasterised alone): `(H, W)`."""
+    return _coverage_count_padded(*_pad(clip, faces), width=width, height=height)
 
 
 def _edge_distance_and_inside(tri, px, py):
@@ -53,14 +81,14 @@ def test_full_screen_quad_covers_every_pixel_once(size):
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     count = np.asarray(_coverage_count(clip, faces, width=w, height=h))
     assert count.sum() == w * h and np.all(count == 1)
-    frag = render.rasterize_clip(clip, faces, width=w, height=h)
+    frag = _raster_clip(clip, faces, width=w, height=h)
     assert np.all(frag.covered) and int(frag.overflow) == 0
 
 
 def test_axis_aligned_rectangle_exact_count():
     # x ∈ [2.3, 9.7] holds centres of columns 2..9, y ∈ [1.0, 6.0] (an edge through no centre)
     # holds rows 1..5; the diagonal passes exactly through centres, which must not double.
-    w = h = 16
+    w, h = W, H
     quad = _pixel_clip([[2.3, 1.0], [9.7, 1.0], [9.7, 6.0], [2.3, 6.0]], width=w, height=h)
     count = np.asarray(_coverage_count(quad, np.array([[0, 1, 2], [0, 2, 3]]), width=w, height=h))
     expected = np.zeros((h, w), int)
@@ -69,7 +97,7 @@ def test_axis_aligned_rectangle_exact_count():
     # Edges exactly on pixel centres: x ∈ [2.5, 6.5], y ∈ [3.5, 7.5] → centres on the boundary
     # go to one side only; a tiling of the plane by two such rectangles covers each once.
     left = _pixel_clip([[-1, 3.5], [6.5, 3.5], [6.5, 7.5], [-1, 7.5]], width=w, height=h)
-    right = _pixel_clip([[6.5, 3.5], [20, 3.5], [20, 7.5], [6.5, 7.5]], width=w, height=h)
+    right = _pixel_clip([[6.5, 3.5], [w + 4, 3.5], [w + 4, 7.5], [6.5, 7.5]], width=w, height=h)
     both = np.concatenate([left, right])
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
     count = np.asarray(_coverage_count(both, faces, width=w, height=h))
@@ -79,14 +107,14 @@ def test_axis_aligned_rectangle_exact_count():
 
 
 def test_random_triangles_match_reference_coverage():
-    w, h = 48, 40
+    w, h = W, H
     rng = np.random.default_rng(3)
     px, py = _centres(w, h)
     for _ in range(6):
         tri = rng.uniform([-8, -8], [w + 8, h + 8], size=(3, 2))
         clip = _pixel_clip(tri, width=w, height=h)
         for method in ("spans", "bbox"):
-            frag = render.rasterize_clip(clip, np.array([[0, 1, 2]]), width=w, height=h, method=method)
+            frag = _raster_clip(clip, np.array([[0, 1, 2]]), method=method)
             inside, dist = _edge_distance_and_inside(tri, px, py)
             far = dist > 1e-7
             assert np.array_equal(np.asarray(frag.covered)[far], inside[far]), method
@@ -110,9 +138,9 @@ def _jittered_grid(n, lo, hi, rng, jitter, snap=False):
 
 @pytest.mark.parametrize("snap, dtype", [(False, np.float64), (True, np.float32)])
 def test_grid_mesh_is_watertight(snap, dtype):
-    w = h = 40
+    w, h = W, H
     rng = np.random.default_rng(5)
-    lo, hi = 4.0, 36.0
+    lo, hi = 4.0, 28.0
     pts, faces = _jittered_grid(9, lo, hi, rng, jitter=0.9, snap=snap)
     e1, e2 = pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]]
     orientation = np.sign(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
@@ -133,7 +161,7 @@ def test_grid_mesh_is_watertight(snap, dtype):
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_fan_around_a_pixel_centre_is_watertight(dtype):
     # 12 triangles meeting at a vertex exactly on a pixel centre: covered by exactly one.
-    w = h = 24
+    w, h = W, H
     c = np.array([12.5, 12.5])
     ang = np.linspace(0, 2 * np.pi, 13)[:-1]
     ring = c + 8 * np.stack([np.cos(ang), np.sin(ang)], -1)
@@ -147,27 +175,26 @@ def test_fan_around_a_pixel_centre_is_watertight(dtype):
 
 
 def test_nearer_triangle_wins_regardless_of_order():
-    w = h = 16
-    near_tri = _pixel_clip([[0, 0], [16, 0], [0, 16]], z=-0.2, width=w, height=h)
-    far_tri = _pixel_clip([[0, 0], [16, 0], [16, 16]], z=0.5, width=w, height=h)
+    w, h = W, H
+    near_tri = _pixel_clip([[0, 0], [w, 0], [0, w]], z=-0.2, width=w, height=h)
+    far_tri = _pixel_clip([[0, 0], [w, 0], [w, w]], z=0.5, width=w, height=h)
     for order in (0, 1):
         clip = np.concatenate([near_tri, far_tri] if order == 0 else [far_tri, near_tri])
         faces = np.array([[0, 1, 2], [3, 4, 5]])
-        frag = render.rasterize_clip(clip, faces, width=w, height=h)
+        frag = _raster_clip(clip, faces)
         near_id = 0 if order == 0 else 1
         both = np.asarray(_coverage_count(clip, faces, width=w, height=h)) == 2
         assert both.sum() > 20
         assert np.all(np.asarray(frag.triangle_id)[both] == near_id)
         assert np.allclose(np.asarray(frag.depth)[both], -0.2)
-        only_far = np.asarray(render.rasterize_clip(clip, faces[1 - near_id: 2 - near_id], width=w,
-                                                    height=h).covered) & ~both
+        only_far = np.asarray(_raster_clip(clip, faces[1 - near_id: 2 - near_id]).covered) & ~both
         assert np.allclose(np.asarray(frag.depth)[only_far], 0.5)
     # Depth varying across triangles: two crossing planes, each wins where it is nearer.
-    a = _pixel_clip([[0, 0], [32, 0], [0, 32]], z=np.array([-0.5, 0.5, -0.5]), width=w, height=h)
-    b = _pixel_clip([[0, 0], [32, 0], [0, 32]], z=np.array([0.0, 0.0, 0.0]), width=w, height=h)
-    frag = render.rasterize_clip(np.concatenate([a, b]), np.array([[0, 1, 2], [3, 4, 5]]), width=w, height=h)
+    a = _pixel_clip([[0, 0], [2 * w, 0], [0, 2 * w]], z=np.array([-0.5, 0.5, -0.5]), width=w, height=h)
+    b = _pixel_clip([[0, 0], [2 * w, 0], [0, 2 * w]], z=np.array([0.0, 0.0, 0.0]), width=w, height=h)
+    frag = _raster_clip(np.concatenate([a, b]), np.array([[0, 1, 2], [3, 4, 5]]))
     px, _ = _centres(w, h)
-    za = -0.5 + px / 32  # plane a's NDC depth at the centre
+    za = -0.5 + px / (2 * w)  # plane a's NDC depth at the centre
     ids = np.asarray(frag.triangle_id)
     assert np.all(ids[za < -1e-9] == 0) and np.all(ids[za > 1e-9] == 1)
 
@@ -263,7 +290,7 @@ def test_near_plane_clipping(behind):
 
 def test_mesh_through_the_near_plane_is_watertight():
     """A floor grid reaching behind the camera: every pixel that sees it is covered once."""
-    cam = render.look_at((0.1, 0.0, 0.0), (0.1, -0.3, -1.0), fov_y_deg=70.0, width=32, height=32, near=0.3,
+    cam = render.look_at((0.1, 0.0, 0.0), (0.1, -0.3, -1.0), fov_y_deg=70.0, width=W, height=H, near=0.3,
                          far=50.0)
     rng = np.random.default_rng(2)
     n = 7
@@ -273,8 +300,8 @@ def test_mesh_through_the_near_plane_is_watertight():
     verts[:, [0, 2]] += rng.uniform(-0.4, 0.4, size=(n * n, 2)) * (np.abs(verts[:, [0, 2]]) < 5.9)
     faces = render.grid_faces(n)
     clip = render.project(cam, verts)
-    count = np.asarray(_coverage_count(clip, faces, width=32, height=32))
-    point, hit = render.unproject_to_plane(cam, *_centres(32, 32), y=-1.0)
+    count = np.asarray(_coverage_count(clip, faces))
+    point, hit = render.unproject_to_plane(cam, *_centres(W, H), y=-1.0)
     point, hit = np.asarray(point), np.asarray(hit)
     on_grid = hit & np.all(np.abs(point[..., [0, 2]]) < 5.5, axis=-1)
     dist = np.where(hit[..., None], point - np.asarray(cam.eye), 0) @ np.asarray(cam.forward)
@@ -285,9 +312,9 @@ def test_mesh_through_the_near_plane_is_watertight():
     behind = np.asarray(clip[:, 2] + clip[:, 3] < 0)[faces].sum(-1)
     quads = int(np.sum(behind == 1))
     assert quads >= 2
-    full = render.rasterize_clip(clip, faces, width=32, height=32)
-    exact = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads)
-    short = render.rasterize_clip(clip, faces, width=32, height=32, max_clipped=quads - 1)
+    full = _raster_clip(clip, faces)
+    exact = _raster_clip(clip, faces, max_clipped=quads)
+    short = _raster_clip(clip, faces, max_clipped=quads - 1)
     assert int(full.overflow) == 0 and int(exact.overflow) == 0 and int(short.overflow) == 1
     assert np.array_equal(np.asarray(exact.triangle_id), np.asarray(full.triangle_id))
 
@@ -326,13 +353,13 @@ def test_budget_overflow_is_reported():
 
 
 def test_interpolate_gradients():
-    cam, verts, faces, _ = _perspective_scene(4)
+    cam, verts, faces, _ = _perspective_scene()  # the other tests' mesh: its programs are compiled
     frag = render.rasterize(cam, verts, faces)
     rng = np.random.default_rng(0)
     attrs = rng.normal(size=(len(verts), 2))
     weights = rng.normal(size=(cam.height, cam.width, 2))
-    loss = lambda a: jnp.sum(render.interpolate(a, faces, frag) * weights)
-    g = np.asarray(jax.grad(loss)(attrs))
+    loss = lambda a, faces, frag, weights: jnp.sum(render.interpolate(a, faces, frag) * weights)
+    g = np.asarray(jax.jit(jax.grad(loss))(attrs, faces, frag, weights))  # one program, no captured constants
     # Linear in the attributes: the gradient is the scatter of barycentric weights.
     b, ids = np.asarray(frag.barycentrics), np.asarray(frag.triangle_id)
     expected = np.zeros_like(attrs)
@@ -340,12 +367,14 @@ def test_interpolate_gradients():
     np.add.at(expected, faces[ids[cov]], b[cov][..., None] * weights[cov][:, None, :])
     assert np.allclose(g, expected, atol=1e-12)
     # Through the vertex positions (fixed coverage): matches central differences.
-    pos_loss = lambda v: jnp.sum(render.interpolate(jnp.asarray(attrs), faces, render.rasterize(cam, v, faces))
-                                 * weights)
-    gv = np.asarray(jax.grad(pos_loss)(jnp.asarray(verts)))
+    def pos_loss(v, cam, faces, attrs, weights):
+        return jnp.sum(render.interpolate(attrs, faces, render.rasterize(cam, v, faces)) * weights)
+
+    gv = np.asarray(jax.jit(jax.grad(pos_loss))(jnp.asarray(verts), cam, faces, attrs, weights))
     direction = rng.normal(size=verts.shape)
     eps = 1e-6
-    fd = (pos_loss(verts + eps * direction) - pos_loss(verts - eps * direction)) / (2 * eps)
+    fd = (pos_loss(verts + eps * direction, cam, faces, attrs, weights)
+          - pos_loss(verts - eps * direction, cam, faces, attrs, weights)) / (2 * eps)
     assert np.isfinite(gv).all() and np.any(gv != 0)
     assert np.isclose(np.sum(gv * direction), fd, rtol=1e-5, atol=1e-7)
 
