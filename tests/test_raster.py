@@ -1,7 +1,5 @@
 """Rasteriser: exact coverage, watertight edges, depth order, interpolation, clipping, budgets."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,15 +46,12 @@ def _centres(width, height):
     return px, py
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height"))
-def _coverage_count_padded(clip, faces, *, width, height):
-    one = lambda f: render.rasterize_clip(clip, f[None], width=width, height=height).covered
-    return jnp.sum(jax.vmap(one)(faces), axis=0)
-
-
 def _coverage_count(clip, faces, *, width=W, height=H):
-    """How many triangles cover each pixel (each triangle rasterised alone): `(H, W)`."""
-    return _coverage_count_padded(*_pad(clip, faces), width=width, height=height)
+    """How many triangles cover each pixel (each triangle rasterised alone): `(H, W)`. Each
+    call is the padded `rasterize_clip` program the tests compile anyway (no program of its own)."""
+    faces = np.asarray(faces)
+    return sum(np.asarray(_raster_clip(clip, faces[k:k + 1], width=width, height=height).covered, int)
+               for k in range(len(faces)))
 
 
 def _edge_distance_and_inside(tri, px, py):
