@@ -34,6 +34,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .camera import Camera, project
@@ -398,8 +399,6 @@ def default_budgets(num_faces: int, width: int, height: int) -> tuple[int, int]:
     return 3 * num_faces + 16 * height, 3 * num_faces + 4 * width * height
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows", "max_fragments",
-                                             "max_clipped"))
 def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans",
                    max_rows: int | None = None, max_fragments: int | None = None,
                    max_clipped: int | None = None) -> Fragments:
@@ -417,6 +416,10 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
 
     **Returns:** `Fragments` for an `(height, width)` image. Barycentrics and depth are
     differentiable with respect to `clip` for fixed coverage; coverage is not.
+
+    The defaults are filled in before the compiled program is looked up, so a call that
+    leaves an option out and one that passes its default value share one program (`jax.jit`
+    keys its cache on the keywords given, not their values).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -427,10 +430,17 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
     rows_default, frag_default = default_budgets(faces.shape[0], width, height)
-    max_rows = rows_default if max_rows is None else max_rows
-    max_fragments = frag_default if max_fragments is None else max_fragments
-    n_second = default_max_clipped(faces.shape[0]) if max_clipped is None else max_clipped
-    sub, bary, valid, sub_face, over_clip, clipped = _clip_triangles(clip, faces, n_second)
+    return _rasterize_clip(
+        clip, faces, width=int(width), height=int(height), method=method,
+        max_rows=int(rows_default if max_rows is None else max_rows),
+        max_fragments=int(frag_default if max_fragments is None else max_fragments),
+        max_clipped=int(default_max_clipped(faces.shape[0]) if max_clipped is None else max_clipped))
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "method", "max_rows", "max_fragments",
+                                             "max_clipped"))
+def _rasterize_clip(clip, faces, *, width, height, method, max_rows, max_fragments, max_clipped):
+    sub, bary, valid, sub_face, over_clip, clipped = _clip_triangles(clip, faces, max_clipped)
     winner, overflow = _visibility(lax.stop_gradient(sub), valid, width, height, method, max_rows, max_fragments)
     overflow = overflow + over_clip
     hit, bary, depth = _resolve(winner, sub, bary, clipped, width, height)
@@ -439,7 +449,6 @@ def rasterize_clip(clip, faces, *, width: int, height: int, method: str = "spans
     return Fragments(face, bary, depth, overflow.astype(jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("method", "max_rows", "max_fragments", "max_clipped"))
 def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_rows: int | None = None,
               max_fragments: int | None = None, max_clipped: int | None = None) -> Fragments:
     """Rasterise a triangle mesh seen by `camera` into a `(camera.height, camera.width)` image.
@@ -447,16 +456,30 @@ def rasterize(camera: Camera, vertices, faces, *, method: str = "spans", max_row
     **Arguments:**
     - `camera`: a `render.Camera`.
     - `vertices`: `(V, 3)` world positions; `faces`: `(F, 3)` int vertex indices.
-    - `method`, `max_rows`, `max_fragments`, `max_clipped`: as for `rasterize_clip`.
+    - `method`, `max_rows`, `max_fragments`, `max_clipped`: as for `rasterize_clip` (defaults
+      filled in before the compiled program is looked up, as there).
 
     **Returns:** `Fragments`. Triangles are two-sided; near-plane clipping, z-buffered.
     """
     vertices = jnp.asarray(vertices)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
-    return rasterize_clip(project(camera, vertices), faces, width=camera.width, height=camera.height,
-                          method=method, max_rows=max_rows, max_fragments=max_fragments, max_clipped=max_clipped)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    num_faces = np.shape(faces)[0]
+    rows_default, frag_default = default_budgets(num_faces, camera.width, camera.height)
+    return _rasterize(
+        camera, vertices, faces, method=method,
+        max_rows=int(rows_default if max_rows is None else max_rows),
+        max_fragments=int(frag_default if max_fragments is None else max_fragments),
+        max_clipped=int(default_max_clipped(num_faces) if max_clipped is None else max_clipped))
 
+
+@functools.partial(jax.jit, static_argnames=("method", "max_rows", "max_fragments", "max_clipped"))
+def _rasterize(camera, vertices, faces, *, method, max_rows, max_fragments, max_clipped):
+    return rasterize_clip(project(camera, vertices), faces, width=camera.width, height=camera.height,
+                          method=method, max_rows=max_rows, max_fragments=max_fragments,
+                          max_clipped=max_clipped)
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))

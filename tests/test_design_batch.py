@@ -28,7 +28,7 @@ BATCHES = textwrap.dedent(
     targets = [inv.logo_target(16), 0.5 + rng.uniform(size=(16, 16)),
                inv.logo_target(16, background=0.6)]
     opts = dict(iterations=20, sizes=(16,))
-    lm_opts = dict(iterations=(3, 10), sizes=(8, 16), coarse_solver="lm")
+    lm_opts = dict(iterations=(3, 20), sizes=(8, 16), coarse_solver="lm")  # stage 2 as `opts`
 
     def pool(theta):
         return np.asarray(inv.render_drops(np.asarray(theta), 16, 4, None, inv.Optics(), 16))
@@ -36,7 +36,7 @@ BATCHES = textwrap.dedent(
     # droplets: 16² (one stage), 3 targets padded to 4 (the padding row is skipped)
     drop_targets = [pool([[0.2, -0.1, 0.3, 0.03, 1.0]]), pool([[-0.3, 0.25, 0.25, -0.02, 2.0]]),
                     0.5 + rng.uniform(size=(16, 16))]
-    dopts = dict(steps=4, starts=2, max_steps=5)
+    dopts = dict(steps=4, starts=2, max_steps=5, reseed=False)  # re-seeding: test_inverse_drops
     sharded = inv.fit_heightfield_batch(targets, **opts)
     lm = inv.fit_heightfield_batch(targets[:2], **lm_opts)
     dsharded = inv.fit_drops_batch(drop_targets, 1, **dopts)

@@ -390,11 +390,11 @@ def test_grid_mesh_shapes_and_placement():
 def test_new_camera_or_vertices_do_not_recompile():
     cam, verts, faces, _ = _perspective_scene()
     render.rasterize(cam, verts, faces)
-    before = render.rasterize._cache_size()
+    before = render.raster._rasterize._cache_size()
     other = render.look_at((-0.5, 0.9, 2.0), (0.1, -0.2, 0.0), fov_y_deg=40.0, width=cam.width, height=cam.height,
                            near=0.2, far=5.0)
     frag = render.rasterize(other, verts + 0.05, faces)
-    assert render.rasterize._cache_size() == before
+    assert render.raster._rasterize._cache_size() == before
     assert np.asarray(frag.covered).sum() > 100
 
 
