@@ -9,6 +9,11 @@ process intermittently in full runs (`Fatal Python error: Aborted` in
 
 `JAXCAUSTICS_TEST_TIMES=FILE` appends each test's CPU and wall seconds to FILE (JSON lines), a
 profile of the suite that a loaded machine distorts less than `--durations`.
+
+The suite is compile-bound, so XLA's CPU backend compiles with LLVM's optimisation level 0
+(`--xla_backend_optimization_level=0`; an `XLA_FLAGS` that names the option wins): it cut the
+CPU time of the caustics-refine and water-adjoint files from 198 to 152 s with the same
+results. Benchmarks and the command line keep XLA's default.
 """
 
 import fcntl
@@ -16,8 +21,11 @@ import json
 import os
 import time
 
-import jax
-import pytest
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads it when it starts)
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("JAXCAUSTICS_NO_COMPILE_CACHE", "1")
