@@ -259,37 +259,89 @@ def _inside(i0, j0, l: int, k: int, resolution: int, taps: int):
     return (rows >= 0) & (rows < resolution) & (cols >= 0) & (cols < resolution)
 
 
+UNROLL_TAPS = 6
+"""Windows up to this side are splatted by unrolled code; wider ones by `lax.scan`s over the
+window pixels (one compiled body whatever the window: the unrolled code's compile time grows
+with `taps²`, ~50 s at 10 taps)."""
+
+
+def _as_float(l, k, dtype):
+    """Window row and column as floats: Python floats when unrolled, else traced."""
+    if isinstance(l, int):
+        return float(l), float(k)
+    return l.astype(dtype), k.astype(dtype)
+
+
+def _pixel_value(sides, weights, l, k):
+    """Every cell's deposit on its window pixel `(l, k)` (row, column; floats)."""
+    value = 0.0
+    for s, side in enumerate(sides):
+        value = value - weights[s // 3] * _rows(_columns(*side, k), l)
+    return value
+
+
 def _forward(px, pz, flux, valid, resolution: int, taps: int):
     i0, j0, sides, weights = _windows(px, pz, flux, valid, taps, resolution)
     r = resolution
-    image = jnp.zeros((r * r,), px.dtype)
+    dtype = px.dtype
+
     # One flat scatter-add per window pixel, of contiguous per-cell values: the heavy
     # elementwise code that computes them stays vectorised over the cells.
-    for l, k in _window_pixels(taps):
-        value = 0.0
-        for s, side in enumerate(sides):
-            value = value - weights[s // 3] * _rows(_columns(*side, float(k)), float(l))
+    def add(image, l, k):
+        value = _pixel_value(sides, weights, *_as_float(l, k, dtype))
         inside = _inside(i0, j0, l, k, r, taps)
         if inside is not None:
             value = jnp.where(inside, value, 0.0)
-        image = scatter_add(image, _index(i0, j0, l, k, r), value)
+        return scatter_add(image, _index(i0, j0, l, k, r), value)
+
+    image = jnp.zeros((r * r,), dtype)
+    if taps <= UNROLL_TAPS:
+        for l, k in _window_pixels(taps):
+            image = add(image, l, k)
+    else:
+        image = jax.lax.scan(lambda im, t: (add(im, t // taps, t % taps), None), image,
+                             jnp.arange(taps * taps))[0]
     return image.reshape(r, r), (px, pz, flux, valid, i0, j0, sides, weights)
+
+
+def _side_sums(g, side, l, k):
+    """One window pixel's terms `(g·edge, g·∫(1 − t) dt, g·∫ t dt)` of a side (`_backward_sums`)."""
+    xa, za, xb, zb = side
+    a, b = _moments(*_interval(xa, xb - xa, k), *_interval(za, zb - za, l))
+    return g * _rows(_columns(xa, za, xb, zb, k), l), g * a, g * b
 
 
 def _backward_sums(gs, sides, taps: int):
     """Per side, over its cell's window pixels (`gs`: the cotangent there, `{(l, k): (M, M)}`),
     `(Σ g·edge, Σ g·∫(1 − t) dt, Σ g·∫ t dt)` of the side's part in each pixel."""
     out = []
-    for xa, za, xb, zb in sides:
-        ex, ez = xb - xa, zb - za
+    for side in sides:
         edge = m0 = m1 = 0.0
         for (l, k), g in gs.items():
-            a, b = _moments(*_interval(xa, ex, float(k)), *_interval(za, ez, float(l)))
-            edge = edge + g * _rows(_columns(xa, za, xb, zb, float(k)), float(l))
-            m0 = m0 + g * a
-            m1 = m1 + g * b
+            e, a, b = _side_sums(g, side, float(l), float(k))
+            edge, m0, m1 = edge + e, m0 + a, m1 + b
         out.append((edge, m0, m1))
     return tuple(out)
+
+
+def _backward_sums_scan(g, i0, j0, sides, resolution: int, taps: int):
+    """`_backward_sums` for wide windows: one `lax.scan` over the window pixels, the cotangent
+    gathered in its body, the sums in its carry."""
+    r = resolution
+    dtype = sides[0][0].dtype
+
+    def body(carry, t):
+        l, k = t // taps, t % taps
+        gp = g[_index(i0, j0, l, k, r)]
+        inside = _inside(i0, j0, l, k, r, taps)
+        gp = gp if inside is None else jnp.where(inside, gp, 0.0)
+        lf, kf = _as_float(l, k, dtype)
+        return tuple(tuple(c + d for c, d in zip(acc, _side_sums(gp, side, lf, kf)))
+                     for acc, side in zip(carry, sides)), None
+
+    zero = jnp.zeros(i0.shape, dtype)
+    init = tuple((zero, zero, zero) for _ in sides)
+    return jax.lax.scan(body, init, jnp.arange(taps * taps))[0]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
@@ -314,12 +366,15 @@ def _splat_bwd(resolution, taps, residuals, g):
     px, pz, flux, valid, i0, j0, sides, weights = residuals
     r = resolution
     g = g.reshape(-1)
-    gs = {}
-    for l, k in _window_pixels(taps):
-        gp = g[_index(i0, j0, l, k, r)]
-        inside = _inside(i0, j0, l, k, r, taps)
-        gs[(l, k)] = gp if inside is None else jnp.where(inside, gp, 0.0)
-    sums = materialized(lambda gs_, s: _backward_sums(gs_, s, taps), valid, gs, sides)
+    if taps > UNROLL_TAPS:
+        sums = _backward_sums_scan(g, i0, j0, sides, r, taps)
+    else:
+        gs = {}
+        for l, k in _window_pixels(taps):
+            gp = g[_index(i0, j0, l, k, r)]
+            inside = _inside(i0, j0, l, k, r, taps)
+            gs[(l, k)] = gp if inside is None else jnp.where(inside, gp, 0.0)
+        sums = materialized(lambda gs_, s: _backward_sums(gs_, s, taps), valid, gs, sides)
     ct_sides, ct_weights = [], [0.0, 0.0]
     for s, ((xa, za, xb, zb), (edge, m0, m1)) in enumerate(zip(sides, sums)):
         w = weights[s // 3]
