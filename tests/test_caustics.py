@@ -1,6 +1,8 @@
 """floor_caustics: exactness on flat water, flux conservation, paraxial intensity, gradients,
 stress, dtype agreement, batching and bad input."""
 
+import functools
+
 import equinox as eqx
 import hypothesis.extra.numpy as hnp
 import jax
@@ -11,7 +13,8 @@ from hypothesis import given, settings, strategies as st
 
 import jaxcaustics as jc
 from jaxcaustics import caustics
-from helpers import check_grads64, random_surface
+from jax.test_util import check_grads
+from helpers import GRAD_TOL, check_grads64, random_surface
 
 
 def gaussian_heights(n, amplitude, width=0.25, center=(0.0, 0.0), dtype=jnp.float64):
@@ -148,16 +151,29 @@ def _fold_amplitude(n, width=0.2, depth=1.0, ior=1.333):
     return width**2 / (depth * (1 - 1 / ior))
 
 
+def _map_8(h):
+    return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), 8, 1, True)[0]
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _optics_map(h, depth, ior, light, r):
+    return caustics._floor_caustics(h, depth, ior, light, r, 2, True)[0]
+
+
+def check_grads_compiled(f, args, modes):
+    """`check_grads` with the suite's settings on `f` itself, not `jax.jit(f)` as in
+    `check_grads64`: for an `f` that passes captured arrays to a compiled program as arguments
+    (jitting `f` would fold them into the program as constants)."""
+    assert jnp.zeros(()).dtype == jnp.float64, "gradient checks run in float64 (conftest)"
+    check_grads(f, args, order=1, modes=modes, **GRAD_TOL)
+
+
 @pytest.mark.parametrize("case", ["smooth", "near_fold"])
 def test_grads_wrt_heights(case):
-    n, r = 8, 8
+    n = 8
     amp = 0.01 if case == "smooth" else 0.95 * _fold_amplitude(n)
     h = gaussian_heights(n, amp, width=0.2, center=(0.07, -0.03)) + 0.002 * random_surface(n, 3)
-
-    def f(h):
-        return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), r, 1, True)[0]
-
-    check_grads64(f, (h,), modes=("fwd", "rev"))
+    check_grads64(_map_8, (h,), modes=("fwd", "rev"))  # one function for both cases: one compile
 
 
 @pytest.mark.parametrize("case", ["smooth", "near_fold"])
@@ -166,11 +182,10 @@ def test_grads_wrt_optics(case):
     amp = 0.02 if case == "smooth" else 0.9 * _fold_amplitude(n)
     h = gaussian_heights(n, amp, width=0.2, center=(0.05, 0.02)) + 0.002 * random_surface(n, 4)
 
-    def f(depth, ior, light):
-        return caustics._floor_caustics(h, depth, ior, light, r, 2, True)[0]
-
+    # The heights enter as an argument of the compiled program, shared by both cases.
+    f = lambda depth, ior, light: _optics_map(h, depth, ior, light, r)  # noqa: E731
     args = (jnp.asarray(1.0), jnp.asarray(1.333), jnp.array([0.15, -1.0, 0.1]))
-    check_grads64(f, args, modes=("fwd", "rev"))
+    check_grads_compiled(f, args, modes=("fwd", "rev"))
 
 
 def test_grads_chromatic_and_public_entry_point():

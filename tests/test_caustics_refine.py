@@ -2,6 +2,8 @@
 refraction. The resampling against `analytic.Interpolated`, flat water exactly 1, flux
 conservation, gradients (reverse mode, float64), and accuracy against the reference tracer."""
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -42,16 +44,20 @@ def test_flux_is_conserved(method):
     np.testing.assert_allclose(float(landed), float(entering), rtol=1e-12)
 
 
+def _refined_map(h, method):
+    return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), 8, 1, True, method, 2)[0]
+
+
+_MAPS = {m: functools.partial(_refined_map, method=m) for m in ("box", "triangles")}
+
+
 @pytest.mark.parametrize("method,amplitude", [("box", 0.01), ("triangles", 0.01), ("triangles", 0.12)])
 def test_grads_wrt_heights(method, amplitude):
     """Away from folds, and past one (amplitude 0.12 at width 0.2 folds at depth 1)."""
     x, z = jc.mesh(6, jnp.float64)
     h = amplitude * jnp.exp(-((x - 0.07) ** 2 + (z + 0.03) ** 2) / (2 * 0.2**2)) + 0.002 * random_surface(6, 3)
 
-    def f(h):
-        return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), 8, 1, True, method, 2)[0]
-
-    check_grads64(f, (h,), modes=("rev",))
+    check_grads64(_MAPS[method], (h,), modes=("rev",))  # one function per method: one compile
 
 
 def test_refine_lowers_the_error_on_a_folded_bump():

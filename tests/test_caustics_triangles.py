@@ -80,20 +80,20 @@ def _fold_amplitude(width=0.2, depth=1.0, ior=1.333):
     return width**2 / (depth * (1 - 1 / ior))
 
 
+def _map_8(h):
+    return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), 8, 1, True, "triangles")[0]
+
+
 @pytest.mark.parametrize("case", ["smooth", "near_fold", "past_fold"])
 def test_grads_wrt_heights(case):
-    n, r = 8, 8
+    n = 8
     amp = {"smooth": 0.01, "near_fold": 0.95 * _fold_amplitude(), "past_fold": 1.6 * _fold_amplitude()}[case]
     h = gaussian_heights(n, amp, width=0.2, center=(0.07, -0.03)) + 0.002 * random_surface(n, 3)
-
-    def f(h):
-        return caustics._floor_caustics(h, 1.0, 1.333, jnp.array([0.1, -1.0, 0.05]), r, 1, True, "triangles")[0]
-
-    check_grads64(f, (h,), modes=("rev",))
+    check_grads64(_map_8, (h,), modes=("rev",))  # one function for every case: one compile
 
 
 def test_grads_wrt_optics():
-    n, r = 8, 16
+    n, r = 8, 8  # (an 8² map: windows of 3 pixels a side, not 4 as at 16²)
     h = gaussian_heights(n, 0.02, width=0.2, center=(0.05, 0.02)) + 0.002 * random_surface(n, 4)
 
     def f(depth, ior, light):

@@ -2,6 +2,8 @@
 implementation: same map, same derivatives (forward and reverse), at the floor's edges, for
 degenerate and clipped widths, and its own rule under `check_grads`."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -66,19 +68,38 @@ def test_matches_reference(m, r, spread, margin, scale):
     np.testing.assert_allclose(np.asarray(deposit(*box_weights(px, pz, taps, r), flux, r)), np.asarray(ref), atol=1e-12)
 
 
+# Module-level programs (compiled once per shape, shared by the cases of that shape).
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _splat_jvp(primals, tangents, r, taps):
+    return jax.jvp(lambda *a: box_splat(*a, r, taps), primals, tangents)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _splat_vjp(primals, cotangent, r, taps):
+    return jax.vjp(lambda *a: box_splat(*a, r, taps), *primals)[1](cotangent)
+
+
+@functools.lru_cache(maxsize=None)
+def _splat_fn(r, taps):
+    return functools.partial(_splat_static, r=r, taps=taps)
+
+
+def _splat_static(px, pz, flux, r, taps):
+    return box_splat(px, pz, flux, r, taps)
+
+
 @pytest.mark.parametrize("m,r,spread,margin,scale", CASES)
 def test_derivatives_match_reference(m, r, spread, margin, scale):
     px, pz, flux = random_footprints(m, r, seed=m + r, spread=spread, margin=margin, scale=scale)
     taps = taps_for(m, r)
-    fast = lambda *a: box_splat(*a, r, taps)  # noqa: E731
     ref = lambda *a: reference_box(*a, r, taps)  # noqa: E731
     rng = np.random.default_rng(1)
     tangents = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in (px, pz, flux))
-    _, jf = jax.jit(lambda p, t: jax.jvp(fast, p, t))((px, pz, flux), tangents)
+    _, jf = _splat_jvp((px, pz, flux), tangents, r, taps)
     _, jr = jax.jvp(ref, (px, pz, flux), tangents)
     np.testing.assert_allclose(np.asarray(jf), np.asarray(jr), rtol=1e-10, atol=1e-10)
     ct = jnp.asarray(rng.normal(size=(r, r)))
-    vf = jax.jit(lambda *a: jax.vjp(fast, *a)[1](ct))(px, pz, flux)
+    vf = _splat_vjp((px, pz, flux), ct, r, taps)
     vr = jax.vjp(ref, px, pz, flux)[1](ct)
     for a, b in zip(vf, vr):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10)
@@ -87,7 +108,7 @@ def test_derivatives_match_reference(m, r, spread, margin, scale):
 @pytest.mark.parametrize("m,r,spread,margin,scale", [CASES[1], CASES[2], CASES[4]])
 def test_check_grads(m, r, spread, margin, scale):
     px, pz, flux = random_footprints(m, r, seed=3, spread=spread, margin=margin, scale=scale)
-    f = lambda *a: box_splat(*a, r, taps_for(m, r))  # noqa: E731
+    f = jax.jit(_splat_fn(r, taps_for(m, r)))  # the same program for cases of one shape
     check_grads(f, (px, pz, flux), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
 
 

@@ -133,16 +133,36 @@ def taps_for(m, r):
     return -(-r // m) + 2
 
 
-@pytest.mark.parametrize("m,r,spread,margin", [
-    (4, 8, 0.15, 0.0),   # unfolded
-    (5, 6, 0.6, 0.0),    # folded: inverted triangles add up
-    (4, 6, 0.2, 1.5),    # partly off the floor: that part is lost
+_splat_jit = jax.jit(triangle_splat, static_argnums=(3, 4))
+
+
+def _inverted_triangles(px, pz):
+    corners = lambda a: (a[:-1, :-1], a[:-1, 1:], a[1:, :-1], a[1:, 1:])  # noqa: E731
+    return int(jnp.sum(triangle_areas(*corners(px), *corners(pz)) < 0))
+
+
+@pytest.mark.parametrize("spread,margin,kind", [
+    (0.15, 0.0, "unfolded"),
+    (0.6, 0.0, "folded"),   # inverted triangles add up
+    (0.2, 1.5, "off"),      # partly off the floor: that part is lost
 ])
-def test_splat_matches_reference(m, r, spread, margin):
-    px, pz, flux = random_cells(m, r, seed=m * r, spread=spread, margin=margin)
-    taps = 2 * taps_for(m, r) + 2  # wide enough that nothing is shrunk
-    got = jax.jit(triangle_splat, static_argnums=(3, 4))(px, pz, flux, r, taps)
-    np.testing.assert_allclose(np.asarray(got), reference_splat(px, pz, flux, r), rtol=1e-11, atol=1e-11)
+def test_splat_matches_reference(spread, margin, kind):
+    # One shape for every case (each program compiles once): 4² cells over a 6² map, windows
+    # of 6 (unrolled) and 10 (`lax.scan` over the window pixels), both wide enough that
+    # nothing is shrunk (checked).
+    m, r = 4, 6
+    px, pz, flux = random_cells(m, r, seed=7, spread=spread, margin=margin)
+    assert (_inverted_triangles(px, pz) > 0) == (kind == "folded")
+    if kind == "off":
+        assert float(jnp.min(px)) < -1.5 and float(jnp.max(pz)) > r + 0.5
+    xs = jnp.stack([px[:-1, :-1], px[:-1, 1:], px[1:, :-1], px[1:, 1:]])
+    zs = jnp.stack([pz[:-1, :-1], pz[:-1, 1:], pz[1:, :-1], pz[1:, 1:]])
+    extent = float(jnp.max(jnp.maximum(jnp.ptp(xs, axis=0), jnp.ptp(zs, axis=0))))
+    assert extent < 6 - 1 - 0.05  # the widest quadrilateral fits a window of 6
+    want = reference_splat(px, pz, flux, r)
+    for taps in (6, 10):
+        got = _splat_jit(px, pz, flux, r, taps)
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-11, atol=1e-11)
 
 
 def test_flat_lattice_is_exactly_one():
@@ -209,9 +229,22 @@ def test_vmap_matches_loop():
         np.testing.assert_allclose(np.asarray(out[k]), np.asarray(f(*args)), atol=1e-13)
 
 
+def _splat_4_8(px, pz, flux):
+    return triangle_splat(px, pz, flux, 8, taps_for(4, 8))
+
+
+def _splat_wide(px, pz, flux):
+    return triangle_splat(px, pz, flux, 4, 7)  # wider than UNROLL_TAPS: the lax.scan path
+
+
 @pytest.mark.parametrize("spread", [0.1, 0.6])  # away from folds / folded
 def test_check_grads(spread):
-    m, r = 4, 8
-    px, pz, flux = random_cells(m, r, seed=7, spread=spread)
-    f = lambda *a: triangle_splat(*a, r, taps_for(m, r))  # noqa: E731
-    check_grads64(f, (px, pz, flux), modes=("rev",))  # reverse mode only (custom VJP)
+    px, pz, flux = random_cells(4, 8, seed=7, spread=spread)
+    assert (_inverted_triangles(px, pz) > 0) == (spread > 0.5)
+    check_grads64(_splat_4_8, (px, pz, flux), modes=("rev",))  # reverse mode only (custom VJP)
+
+
+def test_check_grads_wide_windows():
+    px, pz, flux = random_cells(2, 4, seed=0, spread=0.5, margin=0.5)
+    assert _inverted_triangles(px, pz) > 0
+    check_grads64(_splat_wide, (px, pz, flux), modes=("rev",))
