@@ -24,7 +24,9 @@ old area / new area of that triangle, exact for a piecewise-linear map, and a pi
 The per-cell data that decides where a window lies (its origin, as integers, clamped onto the
 map, and the triangles' sides relative to it) is materialised once inside a `lax.cond`
 (`_kernels.materialized`), so that every copy XLA makes of the overlaps reads the same bits.
-Each window pixel's overlaps then feed one flat scatter-add of per-cell values.
+Each window pixel's overlaps then feed one flat scatter-add of per-cell values: unrolled for
+windows up to `UNROLL_TAPS` a side, in a `lax.scan` over the window pixels for wider ones
+(compiled once whatever the window; the backward pass likewise).
 
 Differentiation goes through a `custom_vjp` (reverse mode only; `jax.jvp` / `jacfwd` through
 the triangles are refused by JAX): the derivative of a pixel's coverage is the motion of the
