@@ -9,10 +9,10 @@ additively). In two-level form, with the carry `(h_prev, h)` and `A = (1 + λ) I
 Its transpose maps the cotangents `(p, q)` of `(h_prev, h)` to `(−λ q, p + A q)`; writing
 `p = −λ q_prev` this is `(q_prev, q) ← (q, A q − λ q_prev)`: **the same update**, run backwards
 in time. So the vector–Jacobian product of `simulate` with respect to the initial state and
-the drops is the adjoint scheme run through the same fused kernel (`water._levels_steps`),
-seeded by the cotangents of the final state, with those of the saved frames added to `q` at
-their times, and read out (`p + q`, pulled back through `drop_profile`) at the steps where
-drops fell. It stores nothing per step: memory does not grow with `steps`.
+the drops is the adjoint scheme run through the same fused kernel
+(`water_kernel._levels_steps`), seeded by the cotangents of the final state, with those of
+the saved frames added to `q` at their times, and read out (`p + q`, pulled back through
+`drop_profile`) at the steps where drops fell. It stores nothing per step: memory does not grow with `steps`.
 
 How it is wired (so that every transformation keeps working: `jvp`/`jacfwd`, `grad`,
 `linearize` + transpose as optimistix uses them, `vmap`, second order):
@@ -25,7 +25,7 @@ How it is wired (so that every transformation keeps working: `jvp`/`jacfwd`, `gr
   along the run and need the forward trajectory. Running the scheme backwards to recover it
   is unstable for `λ < 1` (it amplifies by up to `1/λ` per step), so only when `k` or `λ`
   carries a tangent does the rule differentiate the time loop by plain autodiff, which is
-  block-checkpointed (`O(sqrt(steps))` states, `water._advance`).
+  block-checkpointed (`O(sqrt(steps))` states, `water_kernel._advance`).
 - Drop fall times (`Drops.step`) are integers: not differentiable (as before); fractional
   fall times are modelled by weighting strengths (`inverse.model`).
 """
@@ -40,25 +40,26 @@ import jax
 import jax.numpy as jnp
 from jax.interpreters import ad
 
-from . import water
+from . import water, water_kernel
 
 
 def _plain(boundary, steps, save_every, h, v, k, lam, drops, start, packed=False):
-    """The time loop itself (`water._evolve`) with the drops' profiles as added fields.
+    """The time loop itself (`water_kernel._evolve`) with the drops' profiles as added fields.
 
-    `packed`: the fast layout of the forward kernel (`water._to_levels`); the default (`False`)
-    is the layout whose plain reverse-mode autodiff is fast (the `k`, `λ` cotangents), the
-    same numbers bit for bit."""
+    `packed`: the fast layout of the forward kernel (`water_kernel._to_levels`); the default
+    (`False`) is the layout whose plain reverse-mode autodiff is fast (the `k`, `λ`
+    cotangents), the same numbers bit for bit."""
     if drops is None:
-        return water._evolve(h, v, k, lam, boundary, steps, save_every, start, None, None,
-                             packed)
+        return water_kernel._evolve(h, v, k, lam, boundary, steps, save_every, start, None,
+                                    None, packed)
     center, radius, strength, when = drops
     n, dtype = h.shape[0], h.dtype
 
     def field(t):
         return water._drops_at(n, when, t, center, radius, strength, dtype)
 
-    return water._evolve(h, v, k, lam, boundary, steps, save_every, start, when, field, packed)
+    return water_kernel._evolve(h, v, k, lam, boundary, steps, save_every, start, when, field,
+                                packed)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
@@ -119,7 +120,7 @@ def _tangent(boundary, steps, save_every, k, lam, drops, start, th, tv, tdrops):
     """Forward mode: the scheme applied to the tangents `(ṫh, ṫv)`, adding the drops' profile
     tangents `∂profile/∂(c, r, s) · (ċ, ṙ, ṡ)` where they fall. Linear in `(th, tv, tdrops)`."""
     if drops is None:
-        return water._evolve(th, tv, k, lam, boundary, steps, save_every, start, None, None)
+        return water_kernel._evolve(th, tv, k, lam, boundary, steps, save_every, start, None, None)
     center, radius, strength, when = drops
     n, dtype = th.shape[0], th.dtype
 
@@ -129,7 +130,7 @@ def _tangent(boundary, steps, save_every, k, lam, drops, start, th, tv, tdrops):
 
         return jax.jvp(profiles, (center, radius, strength), tdrops)[1]
 
-    return water._evolve(th, tv, k, lam, boundary, steps, save_every, start, when, field)
+    return water_kernel._evolve(th, tv, k, lam, boundary, steps, save_every, start, when, field)
 
 
 def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_frames):
@@ -141,12 +142,12 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
 
     def read(acc, levels, t):
         """Pull the cotangent `q − λ q_prev` of the fields added at step `t` (from `levels`, a
-        `water._to_levels` carry, read only where a drop fell) back to the drops' parameters;
+        `water_kernel._to_levels` carry, read only where a drop fell) back to the drops' parameters;
         accumulate into `acc`."""
 
         def pull(acc):
             center, radius, strength, _ = drops
-            qp, q = water._from_levels(levels)
+            qp, q = water_kernel._from_levels(levels)
             dbar = q - lam * qp
 
             def profiles(c, r, s):
@@ -191,16 +192,16 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     """Reverse `steps` updates in two-level form from absolute step `t_top` down to
     `t_top − steps`, calling `read(acc, levels, t)` after reversing update `t` where a drop
     fell. Fused in chunks of reversed updates through the forward kernel and its layout
-    (`water._to_levels`, `water._levels_steps`); a chunk with a drop strictly inside takes
-    single steps (`lax.cond`), as `water._advance_levels`."""
+    (`water_kernel._to_levels`, `water_kernel._levels_steps`); a chunk with a drop strictly
+    inside takes single steps (`lax.cond`), as `water_kernel._advance_levels`."""
     if steps == 0:
         return qp, q, acc
-    c = water._to_levels(qp, q, boundary, steps)
-    fuse = water._chunk(c)
+    c = water_kernel._to_levels(qp, q, boundary, steps)
+    fuse = water_kernel._chunk(c)
 
     def single(cc, t):  # reverse update t, then read the drops that fell at t
         c, acc = cc
-        c = water._levels_steps(c, k, lam, boundary, 1)
+        c = water_kernel._levels_steps(c, k, lam, boundary, 1)
         if when is not None:
             acc = read(acc, c, t)
         return c, acc
@@ -214,7 +215,7 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     def chunk(cc, t_hi):  # reverse updates t_hi − 1, …, t_hi − fuse
         def fast(cc):
             c, acc = cc
-            c = water._levels_steps(c, k, lam, boundary, fuse)
+            c = water_kernel._levels_steps(c, k, lam, boundary, fuse)
             if when is not None:
                 acc = read(acc, c, t_hi - fuse)
             return c, acc
@@ -235,7 +236,7 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     if rest:
         cc = singles(cc, t, rest)
     c, acc = cc
-    qp, q = water._from_levels(c)
+    qp, q = water_kernel._from_levels(c)
     return qp, q, acc
 
 

@@ -8,11 +8,12 @@ import pytest
 
 import jaxcaustics as jc
 from helpers import BOUNDARIES, check_grads64
-from jaxcaustics import water
+from jaxcaustics import water_kernel
 from jaxcaustics.water import Drops
 
-# Chunks start at multiples of water._FUSE (3): drops at a chunk start (0, 3, 6), strictly
-# inside a chunk (4, 11), on the last update (19, in the single-step tail) and never (40).
+# Chunks start at multiples of water_kernel._FUSE (3): drops at a chunk start (0, 3, 6),
+# strictly inside a chunk (4, 11), on the last update (19, in the single-step tail) and never
+# (40).
 STEPS = (0, 2, 7, 20)
 DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
 
@@ -50,7 +51,7 @@ def _stepwise(state, params, steps, drops):
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("n", [16, 23])
 def test_fused_equals_single_steps(boundary, dtype, n):
-    assert water._FUSE > 1  # the fused path is the one under test
+    assert water_kernel._FUSE > 1  # the fused path is the one under test
     params = jc.WaterParams(0.5, 0.995, boundary)
     state, drops = _state(n, dtype), _drops(dtype)
     tol = dict(rtol=1e-5, atol=2e-5) if dtype == jnp.float32 else dict(rtol=1e-12, atol=1e-12)
@@ -71,17 +72,17 @@ def test_packed_layout_is_bitwise_the_clamped_update(n):
     rng = np.random.default_rng(2)
     hp, h = (jnp.asarray(rng.standard_normal((n, n)), jnp.float32) for _ in range(2))
     k, lam = jnp.float32(0.5), jnp.float32(0.995)
-    steps = 2 * water._FUSE + 1
+    steps = 2 * water_kernel._FUSE + 1
 
     def packed(hp, h, k, lam):
-        c = water._to_levels(hp, h, "reflect", steps)
+        c = water_kernel._to_levels(hp, h, "reflect", steps)
         assert len(c) == 3 and c[0].shape == (n + 2, n + 1)
-        c = water._levels_steps(c, k, lam, "reflect", steps)
-        return water._from_levels(c), c[:2]
+        c = water_kernel._levels_steps(c, k, lam, "reflect", steps)
+        return water_kernel._from_levels(c), c[:2]
 
     def clamped(hp, h, k, lam):
         for _ in range(steps):
-            hp, h = water._leapfrog_clamped(hp, h, k, lam)
+            hp, h = water_kernel._leapfrog_clamped(hp, h, k, lam)
         return hp, h
 
     (got, buffers), ref = jax.jit(packed)(hp, h, k, lam), jax.jit(clamped)(hp, h, k, lam)
