@@ -409,31 +409,23 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
     `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units)."""
     falls = (when == t).astype(dtype)
 
-    # Accumulated drop by drop: unrolled for up to `_UNROLLED_DROPS` drops, else a scan (one
-    # compiled body). The vmapped profiles summed over the drop axis ran ~10× slower (XLA
-    # CPU's reduction of an `(M, N, N)` array: 2.3 vs 0.11 ms for 3 drops at 256²); a scan is
-    # as fast forward but its pullback made the end-to-end gradient ~1.7× slower.
+    # Accumulated drop by drop in a scan (one compiled body). The vmapped profiles summed over
+    # the drop axis ran ~10× slower (XLA CPU's reduction of an `(M, N, N)` array: 2.3 vs 0.11
+    # ms for 3 drops at 256²). The profiles unrolled (up to 16 drops, until session 6) gave the
+    # same numbers bit for bit, ran no faster with 3 drops and slower with 7 (128² × 60 steps,
+    # side by side: forward 3.9 against 1.1 ms, end-to-end gradient 0.71× with the scan), and
+    # made every program with drops larger (each call site held M copies: compile time).
     # Each profile is rematerialised under autodiff (`jax.checkpoint`): its polynomial's
     # intermediates would otherwise be residuals of every chunk's `lax.cond` in the
     # checkpointed time loop (that doubled the end-to-end autodiff gradient).
     strength = strength.astype(dtype)
     profile = jax.checkpoint(lambda c, r, s: drop_profile(n, c, r, s, dtype))
-    m = center.shape[0]
-    if m <= _UNROLLED_DROPS:
-        acc = jnp.zeros((n, n), dtype)
-        for i in range(m):
-            acc = acc + profile(center[i], radius[i], strength[i] * falls[i])
-        return acc
 
     def one(acc, xs):
         c, r, s, w = xs
         return acc + profile(c, r, s * w), None
 
     return jax.lax.scan(one, jnp.zeros((n, n), dtype), (center, radius, strength, falls))[0]
-
-
-_UNROLLED_DROPS = 16
-"""Schedules of up to this many drops sum their profiles unrolled (`_drops_at`)."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -192,8 +192,8 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
     """Reverse `steps` updates in two-level form from absolute step `t_top` down to
     `t_top − steps`, calling `read(acc, levels, t)` after reversing update `t` where a drop
     fell. Fused in chunks of reversed updates through the forward kernel and its layout
-    (`water_kernel._to_levels`, `water_kernel._levels_steps`); a chunk with a drop strictly
-    inside takes single steps (`lax.cond`), as `water_kernel._advance_levels`."""
+    (`water_kernel._to_levels`, `water_kernel._levels_steps`); a chunk with a drop at any of
+    its steps takes single steps (`lax.cond`), as `water_kernel._advance_levels`."""
     if steps == 0:
         return qp, q, acc
     c = water_kernel._to_levels(qp, q, boundary, steps)
@@ -214,16 +214,12 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
 
     def chunk(cc, t_hi):  # reverse updates t_hi − 1, …, t_hi − fuse
         def fast(cc):
-            c, acc = cc
-            c = water_kernel._levels_steps(c, k, lam, boundary, fuse)
-            if when is not None:
-                acc = read(acc, c, t_hi - fuse)
-            return c, acc
+            return water_kernel._levels_steps(cc[0], k, lam, boundary, fuse), cc[1]
 
         if when is None:
             return fast(cc)
-        inside = jnp.any((when > t_hi - fuse) & (when < t_hi))
-        return jax.lax.cond(inside, lambda cc: singles(cc, t_hi, fuse), fast, cc)
+        falls = jnp.any((when >= t_hi - fuse) & (when < t_hi))
+        return jax.lax.cond(falls, lambda cc: singles(cc, t_hi, fuse), fast, cc)
 
     chunks, rest = divmod(steps, fuse)
     cc, t = (c, acc), jnp.asarray(t_top, jnp.int32)

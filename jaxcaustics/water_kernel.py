@@ -176,11 +176,11 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     `when` `(M,)` integer steps (or `None`: nothing is added) and `field(t)` → `(N, N)`: before
     update `t` the field is added to both levels when `any(when == t)` (the drops' profiles; the
     tangent run passes their tangents), which leaves `v = h − h_prev` unchanged.
-    Updates run in fused chunks of `_FUSE` steps; a chunk with a drop falling strictly inside it
-    takes `_FUSE` single steps instead (`lax.cond`), a drop at its first step is added before
-    it. Under plain autodiff (only the `k`, `λ` cotangents use it, see `water_adjoint`) memory
-    is `O(sqrt(steps))` states: the outer scan stores one state per block (the two levels, not
-    the scratch) and each block's inner chunks are recomputed on the way back.
+    Updates run in fused chunks of `_chunk(c)` steps; a chunk with a drop falling at any of its
+    steps takes single steps instead (`lax.cond`). Under plain autodiff (only the `k`, `λ`
+    cotangents use it, see `water_adjoint`) memory is `O(sqrt(steps))` states: the outer scan
+    stores one state per block (the two levels, not the scratch) and each block's inner chunks
+    are recomputed on the way back.
     """
     if steps == 0:
         return c
@@ -205,23 +205,20 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
         return jax.lax.scan(body, (c, t), None, length=count)[0][0]
 
     def chunk(c, t):
-        inside = None if when is None else jnp.any((when > t) & (when < t + fuse))
-        if len(c) == 2:  # unpacked (2-step chunks): the drop first, then both branches
-            c = drop_in(c, t)
+        # One `lax.cond` per chunk: a chunk with a drop at any of its steps takes single steps
+        # (one scanned body), the others fuse. The drops' profiles (`field`) are then traced at
+        # one place per loop, inside `singles`. Adding a drop at a chunk's first step before
+        # the fused branch (a second `lax.cond` and a second copy of the profiles) made the
+        # programs with drops larger (the 7-drop test gradient: 30 838 against 18 869 HLO
+        # lines, 7.2 against 3.9 CPU-s to compile) and was not faster (128² × 60 steps, 3
+        # drops, forward and gradient, side by side: 0.97–1.08×, the same numbers bit for bit).
+        def fast(c):
+            return _levels_steps(c, k, lam, boundary, fuse)
 
-            def fast(c):
-                return _levels_steps(c, k, lam, boundary, fuse)
-
-            def slow(c):
-                return single(_levels_steps(c, k, lam, boundary, 1), t + 1)
-        else:  # packed: a drop inside takes the whole chunk as single steps (one scanned body)
-            def fast(c):
-                return _levels_steps(drop_in(c, t), k, lam, boundary, fuse)
-
-            def slow(c):
-                return singles(c, t, fuse)
-
-        return fast(c) if when is None else jax.lax.cond(inside, slow, fast, c)
+        if when is None:
+            return fast(c)
+        falls = jnp.any((when >= t) & (when < t + fuse))
+        return jax.lax.cond(falls, lambda c: singles(c, t, fuse), fast, c)
 
     # Step indices are carried (not scanned over as arrays): nothing here grows with `steps`.
     # The packed scratch level is not carried between blocks (nor stored by checkpointing).

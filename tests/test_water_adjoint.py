@@ -95,8 +95,8 @@ def test_adjoint_check_grads_and_forward_mode():
         return end.velocity, frames
 
     check_grads64(f, (x["h"], x["c"], x["s"]))
-    ja = jax.jacfwd(lambda c: f(x["h"], c, x["s"])[1])(x["c"])
-    jb = jax.jacrev(lambda c: f(x["h"], c, x["s"])[1])(x["c"])
+    ja = jax.jit(jax.jacfwd(lambda c: f(x["h"], c, x["s"])[1]))(x["c"])
+    jb = jax.jit(jax.jacrev(lambda c: f(x["h"], c, x["s"])[1]))(x["c"])
     np.testing.assert_allclose(ja, jb, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(jb))))
 
 
@@ -113,13 +113,18 @@ def test_adjoint_vmap_and_linearize_transpose():
     def loss(c):
         return jnp.sum(heights(c) ** 2)
 
+    @jax.jit  # inside one program, as optimistix's solvers run it
+    def transposed_linearization(c):
+        y, lin = jax.linearize(heights, c)
+        return jax.linear_transpose(lin, c)(2 * y)[0]
+
+    grad = jax.jit(jax.grad(loss))
     cs = jnp.stack([x["c"], x["c"] + 0.05])
-    gv = jax.vmap(jax.grad(loss))(cs)
+    gv = jax.jit(jax.vmap(jax.grad(loss)))(cs)
     for i in range(2):
-        np.testing.assert_allclose(gv[i], jax.grad(loss)(cs[i]), rtol=1e-12, atol=1e-14)
-    y, lin = jax.linearize(heights, x["c"])
-    (ct,) = jax.linear_transpose(lin, x["c"])(2 * y)
-    np.testing.assert_allclose(ct, jax.grad(loss)(x["c"]), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(gv[i], grad(cs[i]), rtol=1e-12, atol=1e-14)
+    ct = transposed_linearization(x["c"])
+    np.testing.assert_allclose(ct, grad(x["c"]), rtol=1e-12, atol=1e-14)
 
 
 def _grad_temp_bytes(n, steps, wrt_coupling=False):

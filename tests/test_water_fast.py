@@ -36,15 +36,19 @@ def _drops(dtype):
     )
 
 
-def _stepwise(state, params, steps, drops):
+def _stepwise(state, params, steps, drops, at=None):
+    """`steps` single `step`s with the drops added before their updates; with `at` (step
+    counts), the list of the states after each of those counts instead (one run)."""
     dtype = state.height.dtype
+    states = {0: state}
     for t in range(steps):
         falling = [] if drops is None else np.flatnonzero(np.asarray(drops.step) == t)
         for m in falling:
             s = jc.add_drop(state, drops.center[m], drops.radius[m], drops.strength[m])
             state = jc.WaterState(s.height.astype(dtype), s.velocity)
         state = jc.step(state, params)
-    return state
+        states[t + 1] = state
+    return state if at is None else [states[a] for a in at]
 
 
 @pytest.mark.parametrize("boundary", BOUNDARIES)
@@ -55,10 +59,10 @@ def test_fused_equals_single_steps(boundary, dtype, n):
     params = jc.WaterParams(0.5, 0.995, boundary)
     state, drops = _state(n, dtype), _drops(dtype)
     tol = dict(rtol=1e-5, atol=2e-5) if dtype == jnp.float32 else dict(rtol=1e-12, atol=1e-12)
-    for steps in STEPS:
-        for d in (None, drops):
+    for d in (None, drops):
+        refs = _stepwise(state, params, max(STEPS), d, at=STEPS)
+        for steps, ref in zip(STEPS, refs):
             out = jc.simulate(state, params, steps, drops=d)
-            ref = _stepwise(state, params, steps, d)
             assert out.height.dtype == dtype
             np.testing.assert_allclose(out.height, ref.height, **tol)
             np.testing.assert_allclose(out.velocity, ref.velocity, **tol)
