@@ -13,8 +13,10 @@ from jaxcaustics.water import Drops
 
 # Chunks start at multiples of water_kernel._FUSE (3): drops at a chunk start (0, 3, 6),
 # strictly inside a chunk (4, 11), on the last update (19, in the single-step tail) and never
-# (40).
-STEPS = (0, 2, 7, 20)
+# (40). 20 steps: six fused chunks in three checkpoint blocks, then a two-step single tail (a
+# 7-step run, dropped in session 6 for compile time, took the same code paths); 2 steps: shorter
+# than a chunk (the unpacked single-step path).
+STEPS = (0, 2, 20)
 DROP_STEPS = [0, 3, 4, 6, 11, 19, 40]
 
 
