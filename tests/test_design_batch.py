@@ -98,10 +98,12 @@ TWO_PROCESSES = textwrap.dedent(
 )
 
 
-def _env(**extra):
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **extra)
-    return env
+def _env(*xla_flags, **extra):
+    """The subprocesses' environment: CPU JAX, this checkout first on the path, and the suite's
+    `XLA_FLAGS` (conftest: LLVM optimisation level 0, compile-bound) with `xla_flags` appended."""
+    flags = " ".join([os.environ.get("XLA_FLAGS", ""), *xla_flags]).strip()
+    return dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags,
+                PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **extra)
 
 
 def _free_port() -> int:
@@ -116,7 +118,7 @@ def _last_json(stdout: str) -> dict:
 
 @pytest.fixture(scope="module")
 def two_devices():
-    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env("--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", "import json\n" + TWO_DEVICES], capture_output=True,
                        text=True, env=env, cwd=ROOT, timeout=TIMEOUT)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -155,8 +157,7 @@ def test_sharded_batch_equals_unsharded_and_is_split(two_devices):
 
 
 def test_batches_across_two_processes(two_devices):
-    env = _env(COORDINATOR=f"127.0.0.1:{_free_port()}")
-    env.pop("XLA_FLAGS", None)
+    env = _env(COORDINATOR=f"127.0.0.1:{_free_port()}")  # one CPU device per process
     procs = [subprocess.Popen([sys.executable, "-c", "import json\n" + TWO_PROCESSES],
                               env=dict(env, PROCESS=str(k)), cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for k in range(2)]
