@@ -51,6 +51,9 @@ def test_registered_renderers_follow_the_protocol(name):
     assert isinstance(r, Renderer)
     w, h = r.size
     state = jc.simulate(jc.add_drop(jc.rest_state(WATER), (0.2, -0.1), 0.2, 0.03), jc.WaterParams(), 4)
+    # Orbit first: the 3-D renderer's last frame below (new sun, chromatic) then has the camera
+    # of its first, whose rasteriser budgets (static shapes) are compiled already.
+    r.orbit(0.2, -0.1)
     for below in (False, True):
         r.set_view(below)
         rgb, timings = r.render(state)
@@ -64,7 +67,6 @@ def test_registered_renderers_follow_the_protocol(name):
                 hits += 1
         assert hits >= 1, "the pool centre region should be in view"
     r.set_view(False)
-    r.orbit(0.2, -0.1)
     sun = r.sun.copy() if hasattr(r, "sun") else None
     with pytest.raises(ValueError):
         r.set_sun([0.0, 1.0, 0.0])  # pointing up
