@@ -1,6 +1,7 @@
 """Freeform caustic design: the exact smoothing solve, the transport start, short fits on a
 photograph, the water-run and slope options, and bad inputs (small grids: seconds each)."""
 
+import jax
 import numpy as np
 import jax.numpy as jnp
 import pytest
@@ -20,24 +21,26 @@ def _dense_laplacian(n):
 
 
 def test_smooth_solve_is_exact_against_a_dense_solve():
+    # The solves jitted, as the fits run them (op by op, each step of the DCTs compiles apart).
+    solve, inverse = jax.jit(smooth_solve), jax.jit(smooth_inverse)
     n, lam = 7, 3.7
     rng = np.random.default_rng(0)
     u = rng.standard_normal((n, n))
     big = _dense_laplacian(n)
-    np.testing.assert_allclose(np.asarray(laplacian(jnp.asarray(u))).ravel(), big @ u.ravel(), **EXACT)
+    np.testing.assert_allclose(np.asarray(jax.jit(laplacian)(jnp.asarray(u))).ravel(), big @ u.ravel(), **EXACT)
     want = np.linalg.solve(np.eye(n * n) + lam * big, u.ravel()).reshape(n, n)
-    np.testing.assert_allclose(np.asarray(smooth_solve(jnp.asarray(u), lam)), want, rtol=1e-10, atol=1e-12)
-    back = smooth_inverse(smooth_solve(jnp.asarray(u), lam), lam)
+    np.testing.assert_allclose(np.asarray(solve(jnp.asarray(u), lam)), want, rtol=1e-10, atol=1e-12)
+    back = inverse(solve(jnp.asarray(u), lam), lam)
     np.testing.assert_allclose(np.asarray(back), u, rtol=1e-10, atol=1e-12)
     # batched over a leading axis, one problem per slice
     two = np.stack([u, 2 * u])
-    np.testing.assert_allclose(np.asarray(smooth_solve(jnp.asarray(two), lam))[1], 2 * want, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(solve(jnp.asarray(two), lam))[1], 2 * want, rtol=1e-10)
 
 
 def test_poisson_solve_is_exact_against_a_dense_solve():
     n, dx = 6, 0.3
     f = np.random.default_rng(1).standard_normal((n, n))
-    phi = np.asarray(poisson_solve(jnp.asarray(f), dx))
+    phi = np.asarray(jax.jit(poisson_solve)(jnp.asarray(f), dx))
     assert abs(phi.mean()) < 1e-12
     # ∇²φ = −Lφ/dx² = f − mean(f)
     np.testing.assert_allclose(-(_dense_laplacian(n) @ phi.ravel()) / dx**2, (f - f.mean()).ravel(),
