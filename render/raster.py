@@ -501,10 +501,14 @@ def work_needed(clip, faces, *, width: int, height: int, method: str = "spans") 
 
     Not jit-able (it returns Python ints). Pick static budgets with a margin, rounded so that a
     moving mesh does not recompile every frame.
+
+    The fragment count's row budget (static) is `rows` rounded up to a power of two: slots past
+    `rows` count nothing, and a new camera or mesh motion then rarely compiles a new program.
     """
     clip, faces = jnp.asarray(clip), jnp.asarray(faces, jnp.int32)
     rows = int(_rows_needed(clip, faces, width=width, height=height))
-    frags = _fragments_needed(clip, faces, width=width, height=height, method=method, max_rows=max(rows, 1))
+    budget = 1 << (max(rows, 1) - 1).bit_length()
+    frags = _fragments_needed(clip, faces, width=width, height=height, method=method, max_rows=budget)
     return rows, int(frags)
 
 

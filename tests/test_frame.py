@@ -114,7 +114,9 @@ def test_flat_water_shows_no_caustic_modulation_waves_do(bare):
 
 
 def test_view_from_below_has_snells_window_and_total_internal_reflection(bare):
-    r = renderer(bare.scene, view="below", chromatic=False)
+    # The bare pool as the fixture builds it (walls not above the water): its mesh, whose
+    # rasteriser-budget programs are compiled already.
+    r = renderer(bare.scene, view="below", rim=0.0, chromatic=False)
     rgb = np.asarray(r(FLAT))
     assert np.isfinite(rgb).all()
     # The sky seen through Snell's window is brighter than the mirrored pool beyond it. Where
