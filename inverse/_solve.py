@@ -11,6 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from jaxcaustics._checks import check_int
@@ -140,11 +141,16 @@ def blur_matrix(resolution: int, sigma: float, dtype) -> jnp.ndarray:
     resolution = check_int("resolution", resolution, minimum=1)
     if not sigma >= 0:
         raise ValueError(f"sigma must be >= 0 (pixels), got {sigma}")
+    return jnp.asarray(host_blur_matrix(resolution, sigma), dtype)
+
+
+def host_blur_matrix(resolution: int, sigma: float) -> np.ndarray:
+    """`blur_matrix` in float64 numpy (host code: no JAX operation to compile)."""
     if sigma == 0:
-        return jnp.eye(resolution, dtype=dtype)
-    i = jnp.arange(resolution, dtype=dtype)
-    w = jnp.exp(-0.5 * ((i[:, None] - i[None, :]) / sigma) ** 2)
-    return w / jnp.sum(w, axis=1, keepdims=True)
+        return np.eye(resolution)
+    i = np.arange(resolution, dtype=np.float64)
+    w = np.exp(-0.5 * ((i[:, None] - i[None, :]) / sigma) ** 2)
+    return w / np.sum(w, axis=1, keepdims=True)
 
 
 def blur(image, matrix):

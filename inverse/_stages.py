@@ -10,6 +10,7 @@ array arguments, and the starts of a stage run one after the other through it.
 
 from __future__ import annotations
 
+import importlib
 import time
 
 import equinox as eqx
@@ -20,10 +21,11 @@ import numpy as np
 import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
 
-from ._solve import blur, blur_matrix, make_solver, solve
+from ._solve import blur, blur_matrix, host_blur_matrix, make_solver, solve
 from .losses import residual as image_residual, saturate
+from ._programs import program
 from .model import render_drops
-from .params import constrain
+from .params import constrain, host_constrain
 from .reseed import reseed
 from .targets import resample
 
@@ -78,8 +80,9 @@ def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, s
     return z, status, k, hist, jnp.sum(r * r), img
 
 
-fit_stage = eqx.filter_jit(stage_solve)
-"""`stage_solve` compiled (one program per stage shape)."""
+fit_stage = program("stage_solve", stage_solve)
+"""`stage_solve` compiled (one program per stage shape; kept across runs as a `jax.export`
+artefact where JAX's persistent cache is on, `inverse._programs`)."""
 
 
 def stage_water(water: jc.WaterParams, factor: int) -> jc.WaterParams:
@@ -182,10 +185,12 @@ class Stages:
         return (jnp.asarray(zs, self.dtype), jnp.asarray(mask, self.dtype), s["target"],
                 s["blur"], s["water"], self.optics, self.bounds, self.level, s["config"])
 
-    def prefetch(self, m: int, columns: int, reseed: bool = True) -> None:
+    def prefetch(self, m: int, columns: int, reseed: bool = False) -> None:
         """Trace, lower and compile (or load from the persistent cache) the programs a fit of
         `m` drops (`columns` 4 or 5) will call, in a background thread, in the order it calls
-        them: each stage's solve, and the coarse stages' re-seed (`inverse.reseed`). The
+        them: each stage's solve, then (with `reseed`) the coarse stages' re-seed
+        (`inverse.reseed`; off by default: a coarse stage re-seeds only when its fit is poor,
+        `wants_reseed`, and compiling it for nothing takes a core from the fit). The
         fit's own work (starts, earlier stages' solves) runs meanwhile: XLA releases Python
         while it computes, so tracing a later stage overlaps it. A call waits for its own
         program; a failed background compile is simply done again (and raises) there."""
@@ -201,11 +206,13 @@ class Stages:
         last = len(self.stages) - 1
         for k in range(len(self.stages)):
             self._ready[("solve", k)] = pool.submit(
-                lambda k=k: fit_stage.lower(*self._args(k, z, mask)).compile())
+                lambda k=k: fit_stage.prepare(*self._args(k, z, mask)))
+        for k in range(len(self.stages)):
             if reseed and k < last:
                 self._ready[("reseed", k)] = pool.submit(
-                    lambda k=k: candidate_losses.lower(*self._candidate_args(k, zs, mask))
-                    .compile())
+                    lambda k=k: candidate_losses.prepare(*self._candidate_args(k, zs, mask)))
+        # the result's SSIM (scikit-image's metrics import scipy.stats: ~1 s) while stages run
+        pool.submit(importlib.import_module, "skimage.metrics")
         pool.shutdown(wait=False)
 
     def _wait(self, key) -> None:
@@ -233,18 +240,20 @@ class Stages:
 
 def stage_target(target: np.ndarray, resolution: int, sigma: float) -> np.ndarray:
     t = resample(target, resolution)
-    b = np.asarray(blur_matrix(resolution, sigma, jnp.float32), np.float64)
+    b = host_blur_matrix(resolution, sigma).astype(np.float32).astype(np.float64)
     return b @ t @ b.T
 
 
 def wants_reseed(p, k: int, loss: float) -> bool:
     """Whether problem `p`'s stage `k`, at `loss`, re-seeds its best solution
-    (`inverse.reseed`): every coarse stage; the last only when its loss is above
+    (`inverse.reseed`): a coarse stage only when its fit is poor, its loss at least
+    `COARSE_ACCEPT` times flat water's (no start was good enough to skip the others: on the
+    default pool the true drops leave 0.13); the last stage when its loss is above
     `p.success_error²` times flat water's (a fit that would not be "successful")."""
     if not p.reseed:
         return False
     if k < len(p.schedule) - 1:
-        return True
+        return bool(loss >= COARSE_ACCEPT * p.run.flat_loss(k))
     return bool(loss > p.success_error**2 * p.run.flat_loss(k))
 
 
@@ -338,7 +347,7 @@ def descend(problems, zs, first, solve) -> list:
                         "losses": losses.tolist(), "loss": float(finite[best]),
                         "steps": [o["steps"] for o in outs[b]], "seconds": stage_seconds[-1],
                         "image": outs[b][best]["image"],
-                        "theta": np.asarray(constrain(jnp.asarray(zs[b][best]), p.bounds, p.steps))}
+                        "theta": host_constrain(zs[b][best], p.bounds, p.steps)}
                 if p.callback is not None:
                     p.callback(info)
                 if p.verbose:

@@ -28,7 +28,7 @@ from ._stages import (COARSE_ACCEPT as COARSE_ACCEPT, CONVERGED_ERROR as CONVERG
 from .config import Optics
 from .losses import loss as image_loss, ssim_psnr
 from .model import render_drops
-from .params import Bounds, check_theta, constrain, unconstrain
+from .params import Bounds, check_theta, host_constrain, host_unconstrain
 from .rings import ring_drops
 from .targets import load_target, prepare_target, resample, saturation_level
 
@@ -408,7 +408,8 @@ def fit_drops(
     - `callback`: called after each stage with a dict (`stage`, `resolution`, `sigma`,
       `factor`, `losses`, `loss`, `steps`, `seconds`, `image`); `verbose` prints the same;
       `progress` shows a tqdm bar (one tick per start and stage) with the current loss.
-    - `reseed`: after the coarse stages, and after the last one when it is not matched, try
+    - `reseed`: after a coarse stage whose fit is poor (loss at least `COARSE_ACCEPT` of flat
+      water's), and after the last one when it is not matched, try
       every drop with its sign flipped or strength rescaled at shifted fall times (one
       batched forward pass, `inverse.reseed`) and solve again from the best (default `True`).
 
@@ -432,7 +433,7 @@ def fit_drops(
                        [], (), 0, started, np.zeros(1), str(p.solver), count_losses, (),
                        p.schedule, ())
     if not p.auto:
-        p.run.prefetch(p.n_drops, p.k_cols, p.reseed)  # compiles while the starts are made
+        p.run.prefetch(p.n_drops, p.k_cols)  # compiles while the starts are made
         zs = _starts(p)
     out = descend([p], [zs], first, solve_each([p]))[0]
     return finish(p, out, started, count_losses)
@@ -440,7 +441,7 @@ def fit_drops(
 
 def finish(p, out: dict, started: float, count_losses=()) -> DropFit:
     """The `DropFit` of one problem's `descend` outcome."""
-    theta = np.asarray(constrain(jnp.asarray(out["z"]), p.bounds, p.steps), np.float64)
+    theta = host_constrain(out["z"], p.bounds, p.steps)
     return _result(theta, p.target, np.asarray(out["image"], np.float64),
                    p.brightness_independent, STATUS[out["status"]], None, p.success_error,
                    out["history"], out["stage_ends"], out["steps"], started,
@@ -548,7 +549,7 @@ def _starts(p: _Setup) -> list:
     """The starts of a fixed drop count, unconstrained: a list of `(M, K)` arrays."""
     thetas = _init_thetas(p.init, p.target, p.n_drops, p.starts, p.n, p.steps, p.water,
                           p.optics, p.bounds, p.fit_time, p.rng, p.dtype, p.schedule[0])
-    return [np.asarray(unconstrain(t, p.bounds, p.steps)) for t in thetas]
+    return list(host_unconstrain(thetas, p.bounds, p.steps))
 
 
 def _auto_count(p: _Setup):
@@ -569,7 +570,7 @@ def _auto_count(p: _Setup):
         m_pad = max(1, found.shape[0])
         base = _filter_starts(p.target, m_pad, 1, p.n, steps, p.water, p.optics, stage, p.bounds,
                               p.fit_time, p.rng, found)[0]
-    z_all = np.asarray(unconstrain(base, p.bounds, steps))
+    z_all = host_unconstrain(base, p.bounds, steps)
     losses, z_cur, active, misses, last_miss = [run.flat_loss(0)], z_all.copy(), [], 0, None
     for j in range(m_pad):
         trial = active + [j]

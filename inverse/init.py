@@ -237,7 +237,14 @@ def _free_templates(n: int, steps: int, stride: int, water, optics, resolution: 
                                             caustics(-h, scaled, m) - 1]), frames)
 
 
-_free_templates_jit = eqx.filter_jit(_free_templates)
+def _free_templates_program():
+    from ._programs import program
+
+    return program("free_templates", _free_templates)
+
+
+_free_templates_jit = _free_templates_program()
+"""`_free_templates` compiled (kept across runs where JAX's persistent cache is on)."""
 
 
 MIRROR_REACH = 0.5

@@ -113,6 +113,61 @@ def unconstrain(theta, bounds: Bounds, steps: int, margin: float = 1e-3) -> jnp.
     return jnp.concatenate(cols, axis=1)
 
 
+def _host_bounds(bounds: Bounds):
+    bounds = _check_bounds(bounds)
+    return (float(np.asarray(bounds.center)), np.asarray(bounds.radius, np.float64),
+            np.asarray(bounds.strength, np.float64))
+
+
+def _host_z(name, z):
+    z = np.asarray(z, np.float64)
+    if z.ndim < 2 or z.shape[-1] not in (4, 5):
+        raise ValueError(f"{name} must have shape (..., M, 4) or (..., M, 5), got {z.shape}")
+    return z
+
+
+def _sigmoid(u):
+    return 0.5 * (1.0 + np.tanh(0.5 * u))  # overflow-free
+
+
+def host_constrain(z, bounds: Bounds, steps: int) -> np.ndarray:
+    """`constrain` in float64 numpy on the host, for `(…, M, 4|5)` arrays: the host code
+    of a fit (starts, re-seed candidates, results) runs no JAX operation, so a first run
+    compiles none of them one by one."""
+    z = _host_z("z", z)
+    steps = check_int("steps", steps, minimum=0)
+    c, (rlo, rhi), (slo, shi) = _host_bounds(bounds)
+    out = np.empty_like(z)
+    out[..., :2] = c * np.tanh(z[..., :2])
+    out[..., 2] = rlo + (rhi - rlo) * _sigmoid(z[..., 2])
+    out[..., 3] = slo + (shi - slo) * _sigmoid(z[..., 3])
+    if z.shape[-1] == 5:
+        out[..., 4] = max(steps - 1, 0) * _sigmoid(z[..., 4])
+    return out
+
+
+def host_unconstrain(theta, bounds: Bounds, steps: int, margin: float = 1e-3) -> np.ndarray:
+    """`unconstrain` in float64 numpy on the host, for `(…, M, 4|5)` arrays (see
+    `host_constrain`)."""
+    theta = _host_z("theta", theta)
+    steps = check_int("steps", steps, minimum=0)
+    if not 0 < margin < 0.5:
+        raise ValueError(f"margin must lie in (0, 0.5), got {margin}")
+    c, (rlo, rhi), (slo, shi) = _host_bounds(bounds)
+
+    def logit_unit(v, lo, hi):
+        p = np.clip((v - lo) / (hi - lo), margin, 1 - margin)
+        return np.log(p) - np.log1p(-p)
+
+    out = np.empty_like(theta)
+    out[..., :2] = np.arctanh(np.clip(theta[..., :2] / c, -1 + margin, 1 - margin))
+    out[..., 2] = logit_unit(theta[..., 2], rlo, rhi)
+    out[..., 3] = logit_unit(theta[..., 3], slo, shi)
+    if theta.shape[-1] == 5:
+        out[..., 4] = logit_unit(theta[..., 4], 0.0, max(steps - 1, 1))
+    return out
+
+
 def check_theta(name: str, theta, bounds: Bounds, steps: int) -> np.ndarray:
     """Validate a concrete physical `θ` (`(M, 4|5)`, finite, inside the bounds)."""
     t = np.asarray(as_float_array(name, theta, finite=False), dtype=np.float64)

@@ -11,13 +11,13 @@ stage solved again, kept only where that lowers the stage's loss.
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._programs import program
 from .losses import residual as image_residual
-from .params import constrain, unconstrain
+from .params import host_constrain, host_unconstrain
 
 RESEED_SHIFTS = (-1.5, -1.25, -1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
 """Fall-time shifts of a re-seeded drop, in units of its radius in water cells (the rings
@@ -53,8 +53,9 @@ def _candidate_losses(zs, mask, target, blur_m, water, optics, bounds, level, co
     return jax.lax.map(one, zs, batch_size=BATCH)
 
 
-candidate_losses = eqx.filter_jit(_candidate_losses)
-"""`_candidate_losses` compiled (one program per stage shape and candidate count)."""
+candidate_losses = program("candidate_losses", _candidate_losses)
+"""`_candidate_losses` compiled (one program per stage shape and candidate count; kept across
+runs where JAX's persistent cache is on, `inverse._programs`)."""
 
 
 def candidate_count(m: int, columns: int) -> int:
@@ -93,12 +94,11 @@ def reseed(p, k: int, z: np.ndarray, loss: float, solve_one, verbose: bool = Fal
     run, bounds, steps = p.run, p.bounds, p.steps
     best = None
     for round_ in range(RESEED_ROUNDS):
-        theta = np.asarray(constrain(jnp.asarray(z), bounds, steps), np.float64)
+        theta = host_constrain(z, bounds, steps)
         if theta.shape[0] == 0:
             return best
         cands, who = candidates(theta, p.n, steps, bounds)
-        zc = np.asarray(unconstrain(jnp.asarray(cands.reshape(-1, theta.shape[1])), bounds,
-                                    steps)).reshape(cands.shape)
+        zc = host_unconstrain(cands, bounds, steps)
         losses = run.losses(k, zc, np.ones(theta.shape[0]))
         losses = np.where(np.isfinite(losses), losses, np.inf)
         # per drop: its best candidate, kept where it lowers the loss enough
@@ -118,10 +118,10 @@ def reseed(p, k: int, z: np.ndarray, loss: float, solve_one, verbose: bool = Fal
         new = theta.copy()
         for _, i, j in picks:
             new[j] = cands[i][j]
-        z_new = np.asarray(unconstrain(jnp.asarray(new), bounds, steps))
+        z_new = host_unconstrain(new, bounds, steps)
         out = solve_one(z_new)
         if len(picks) > 1:  # drops interact: also the single best change alone
-            single = np.asarray(unconstrain(jnp.asarray(cands[picks[0][1]]), bounds, steps))
+            single = host_unconstrain(cands[picks[0][1]], bounds, steps)
             alone = solve_one(single)
             if alone["loss"] < out["loss"]:
                 out = alone
