@@ -26,6 +26,7 @@ from .losses import residual as image_residual, saturate
 from ._programs import program
 from .model import render_drops
 from .params import constrain, host_constrain
+from .redetect import redetect
 from .reseed import reseed
 from .targets import resample
 
@@ -278,7 +279,9 @@ def descend(problems, zs, first, solve) -> list:
     stage `k` from each `(b, z)` of `items` and returns their outcome dicts (`Stages`), in
     order. Every stage tries the starts in order, a problem's remaining starts skipped once
     one reaches `COARSE_ACCEPT` of flat water's loss; the best of a stage is re-seeded where
-    `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start);
+    `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start),
+    and the last stage's, if still not matched, gets a drop re-detected in its residual
+    (`inverse.redetect`, kept only where it lowers the loss, then re-seeded again);
     the last stage refines the best.
 
     `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,
@@ -326,10 +329,19 @@ def descend(problems, zs, first, solve) -> list:
             for b in range(count):
                 o = outs[b][_best(outs[b])]
                 if wants_reseed(problems[b], k, o["loss"]):
-                    better = reseed(problems[b], k, o["z"], o["loss"],
-                                    lambda z, b=b: solve(k, [(b, z)])[0], problems[b].verbose)
+                    one = (lambda z, b=b: solve(k, [(b, z)])[0])
+                    better = reseed(problems[b], k, o["z"], o["loss"], one, problems[b].verbose)
                     if better is not None:
                         outs[b].append(better)
+                        o = better
+                    if last and wants_reseed(problems[b], k, o["loss"]):
+                        found = redetect(problems[b], k, o, one, problems[b].verbose)
+                        if found is not None:  # the new drop may start with the wrong sign
+                            outs[b].append(found)
+                            again = reseed(problems[b], k, found["z"], found["loss"], one,
+                                           problems[b].verbose)
+                            if again is not None:
+                                outs[b].append(again)
             stage_seconds.append(time.perf_counter() - t_stage)
             for b, p in enumerate(problems):
                 losses = np.asarray([o["loss"] for o in outs[b]])

@@ -411,7 +411,10 @@ def fit_drops(
     - `reseed`: after a coarse stage whose fit is poor (loss at least `COARSE_ACCEPT` of flat
       water's), and after the last one when it is not matched, try
       every drop with its sign flipped or strength rescaled at shifted fall times (one
-      batched forward pass, `inverse.reseed`) and solve again from the best (default `True`).
+      batched forward pass, `inverse.reseed`) and solve again from the best (default `True`);
+      a last stage still not matched then replaces, in turn, each drop by one the matched
+      filter finds in the residual `target − fit` and solves again from the best
+      (`inverse.redetect`), kept only where the loss falls.
 
     **Returns:** a `DropFit`.
     """

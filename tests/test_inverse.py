@@ -173,6 +173,15 @@ def test_bounds_reparameterisation_round_trip():
     assert b.radius[0] - tol <= wild[0, 2] <= b.radius[1] + tol
     assert b.strength[0] - tol <= wild[0, 3] <= b.strength[1] + tol
     assert 0 <= wild[0, 4] <= 9 + tol
+    # the host (numpy, float64) versions the fit's host code uses agree, batched too
+    from inverse.params import host_constrain, host_unconstrain
+
+    z = np.random.default_rng(1).normal(0, 3, (3, 2, 5))
+    ref = np.stack([np.asarray(inv.constrain(jnp.asarray(zi), b, 10)) for zi in z])
+    np.testing.assert_allclose(host_constrain(z, b, 10), ref, rtol=1e-9, atol=1e-12)
+    t = host_constrain(z, b, 10)
+    ref = np.stack([np.asarray(inv.unconstrain(jnp.asarray(ti), b, 10)) for ti in t])
+    np.testing.assert_allclose(host_unconstrain(t, b, 10), ref, rtol=1e-9, atol=1e-9)
 
 
 def test_fit_heightfield_logo_improves():

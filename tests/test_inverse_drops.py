@@ -183,6 +183,46 @@ def test_reseed_flips_a_drop_out_of_the_wrong_sign_minimum():
     assert fit.loss < 1e-2 * stuck.loss
 
 
+def test_redetect_replaces_a_missed_drop_from_the_residual():
+    # the hard pools' other failure in small: one drop started far from the drop it should be
+    # fades there (the solve cannot move it across the pool); the matched filter on the
+    # residual target − fit finds the missed drop, and the solve from the replacement recovers
+    # it (the re-seed test's shapes: its compiled programs serve this one)
+    n, steps = 48, 30
+    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0]])
+    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
+    target = inv.synthetic_target(drops, n, steps)
+    start = true.copy()
+    start[1, :2] = (-0.45, -0.55)
+    opts = dict(steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    stuck = inv.fit_drops(target, 2, reseed=False, **opts)
+    assert stuck.result == "not_matched", (stuck.result, stuck.caustic_error)
+    assert np.linalg.norm(stuck.theta[1, :2] - true[1, :2]) > 0.3, stuck.theta
+    fit = inv.fit_drops(target, 2, **opts)
+    assert fit.successful, (fit.result, fit.caustic_error)
+    got = _matched(true, fit.theta)
+    np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.02)
+    np.testing.assert_array_less(np.abs(got[:, 4] - true[:, 4]), 1.0)
+    np.testing.assert_allclose(got[:, 3], true[:, 3], rtol=0.1)
+
+
+def test_redetect_candidates_replace_one_drop_each():
+    from inverse.redetect import SHIFTS, STRENGTHS, replacements, residual_target
+
+    theta = np.array([[0.1, 0.2, 0.1, 0.02, 5.0], [-0.3, 0.4, 0.12, -0.03, 9.0]])
+    picks = np.array([[0.5, -0.5, 0.1, 0.025, 12.0, 1.0]])
+    c = replacements(theta, picks, 30, 2.0, inv.Bounds())
+    assert c.shape == (2 * len(STRENGTHS) * len(SHIFTS), 2, 5)
+    changed = np.any(c != theta[None], axis=2)  # (C, M): exactly one drop per candidate
+    assert np.all(changed.sum(axis=1) == 1)
+    assert np.allclose(c[changed][:, :2], [0.5, -0.5])
+    assert set(np.round(c[changed][:, 4], 6)) == {12.0 + s * 2.0 for s in SHIFTS}
+    # the residual of a perfect fit is flat, of flat water the target itself (mean 1)
+    t = np.random.default_rng(0).uniform(0.5, 1.5, (16, 16))
+    np.testing.assert_allclose(residual_target(t, 3 * t), 1.0)
+    np.testing.assert_allclose(residual_target(t, np.ones_like(t)), t / t.mean())
+
+
 def test_saturated_png_target_is_fitted_with_the_clip(pool_fit):
     drops, fit = _small_pool(2), pool_fit
     raw = _pool_target(drops, SMALL_N, SMALL_STEPS)
