@@ -6,7 +6,7 @@ caustic error 25-40 %). What it missed is still in the residual `target − fit`
 space-time matched filter (`inverse.init.space_time_drops`, on the coarse stage's water, the
 same program as the starts') picks the `PICKS` strongest drops in `1 + target − fit`, and every
 fitted drop in turn is replaced by each pick (strength × `STRENGTHS`, fall time shifted by
-`SHIFTS` of the filter's age stride), all candidates scored in one batched forward pass (the
+`SHIFTS` of the filter's age stride; or its sign flipped, `FLIP_SHIFTS`), all candidates scored in one batched forward pass (the
 re-seed's program, `inverse.reseed.candidate_losses`, padded to its candidate count so
 nothing new compiles). The stage is solved again from the best candidate and the result kept
 only where its loss is lower.
@@ -27,6 +27,12 @@ STRENGTHS = (0.5, 1.0, 2.0)
 SHIFTS = (-0.5, 0.0, 0.5)
 """Fall-time shifts of a pick, in units of the matched filter's age stride."""
 
+FLIP_SHIFTS = (-1.5, -1.0, -0.5, 0.5, 1.0, 1.5)
+"""Fall-time shifts of a pick with its sign flipped, in units of its radius in water cells:
+the filter can pick a drop's look-alike of the other sign, about one radius of updates
+earlier or later (`inverse.reseed`); measured on a hard pool (case 4): the re-detected drop
+came out a dent 9 updates early where the true one is a bump."""
+
 
 def residual_target(target: np.ndarray, image: np.ndarray) -> np.ndarray:
     """`1 + target/mean(target) − image/mean(image)` `(R, R)`: the caustic modulation the
@@ -36,28 +42,32 @@ def residual_target(target: np.ndarray, image: np.ndarray) -> np.ndarray:
     return 1.0 + t / t.mean() - (a / a.mean() if a.mean() > 0 else a)
 
 
-def replacements(theta: np.ndarray, picks: np.ndarray, steps: int, stride: float,
+def replacements(theta: np.ndarray, picks: np.ndarray, n: int, steps: int, stride: float,
                  bounds) -> np.ndarray:
-    """`(C, M, K)` candidates: `θ` `(M, K)` with one drop replaced by one pick (rows `(x, z,
-    radius, strength, fall_time, …)`), over `STRENGTHS` and (with fall times, `K = 5`)
-    `SHIFTS × stride` updates; clipped inside `bounds`."""
+    """`(C, M, K)` candidates: `θ` `(M, K)` (`n`² water) with one drop replaced by one pick
+    (rows `(x, z, radius, strength, fall_time, …)`), over `STRENGTHS` and (with fall times,
+    `K = 5`) `SHIFTS × stride` updates, and with the pick's sign flipped at `FLIP_SHIFTS`
+    radii (in cells) of updates; clipped inside `bounds`."""
     m, kc = theta.shape
     shifts = SHIFTS if kc == 5 else (0.0,)
+    flips = FLIP_SHIFTS if kc == 5 else (0.0,)
     lo, hi = (float(v) for v in np.asarray(bounds.strength))
     rlo, rhi = (float(v) for v in np.asarray(bounds.radius))
     c = 0.95 * float(np.asarray(bounds.center))
     out = []
     for row in picks:
+        cells = row[2] * n / 2.0
+        options = ([(f, sh * stride) for f in STRENGTHS for sh in shifts]
+                   + [(-1.0, sh * cells) for sh in flips])
         for j in range(m):
-            for f in STRENGTHS:
-                for sh in shifts:
-                    t = theta.copy()
-                    t[j, :2] = np.clip(row[:2], -c, c)
-                    t[j, 2] = np.clip(row[2], 1.05 * rlo, 0.95 * rhi)
-                    t[j, 3] = np.clip(f * row[3], 0.95 * lo, 0.95 * hi)
-                    if kc == 5:
-                        t[j, 4] = np.clip(row[4] + sh * stride, 0.0, max(steps - 1, 0))
-                    out.append(t)
+            for f, dt in options:
+                t = theta.copy()
+                t[j, :2] = np.clip(row[:2], -c, c)
+                t[j, 2] = np.clip(row[2], 1.05 * rlo, 0.95 * rhi)
+                t[j, 3] = np.clip(f * row[3], 0.95 * lo, 0.95 * hi)
+                if kc == 5:
+                    t[j, 4] = np.clip(row[4] + dt, 0.0, max(steps - 1, 0))
+                out.append(t)
     return np.asarray(out).reshape(-1, m, kc)
 
 
@@ -82,7 +92,7 @@ def redetect(p, k: int, outcome: dict, solve_one, verbose: bool = False):
         return None
     theta = host_constrain(z, bounds, steps)
     stride = max(1.0, steps / AGE_FRAMES)
-    cands = replacements(theta, picks, steps, stride, bounds)
+    cands = replacements(theta, picks, p.n, steps, stride, bounds)
     count = candidate_count(m, kc)  # the re-seed's: the same compiled program
     cands = cands[:count]
     if cands.shape[0] < count:

@@ -207,16 +207,21 @@ def test_redetect_replaces_a_missed_drop_from_the_residual():
 
 
 def test_redetect_candidates_replace_one_drop_each():
-    from inverse.redetect import SHIFTS, STRENGTHS, replacements, residual_target
+    from inverse.redetect import FLIP_SHIFTS, SHIFTS, STRENGTHS, replacements, residual_target
 
     theta = np.array([[0.1, 0.2, 0.1, 0.02, 5.0], [-0.3, 0.4, 0.12, -0.03, 9.0]])
     picks = np.array([[0.5, -0.5, 0.1, 0.025, 12.0, 1.0]])
-    c = replacements(theta, picks, 30, 2.0, inv.Bounds())
-    assert c.shape == (2 * len(STRENGTHS) * len(SHIFTS), 2, 5)
+    c = replacements(theta, picks, 40, 30, 2.0, inv.Bounds())
+    assert c.shape == (2 * (len(STRENGTHS) * len(SHIFTS) + len(FLIP_SHIFTS)), 2, 5)
     changed = np.any(c != theta[None], axis=2)  # (C, M): exactly one drop per candidate
     assert np.all(changed.sum(axis=1) == 1)
-    assert np.allclose(c[changed][:, :2], [0.5, -0.5])
-    assert set(np.round(c[changed][:, 4], 6)) == {12.0 + s * 2.0 for s in SHIFTS}
+    new = c[changed]
+    assert np.allclose(new[:, :2], [0.5, -0.5])
+    same, flipped = new[new[:, 3] > 0], new[new[:, 3] < 0]
+    assert set(np.round(same[:, 4], 6)) == {12.0 + s * 2.0 for s in SHIFTS}
+    # flipped: the look-alike of the other sign, one radius (2 cells at 40²) of updates apart
+    assert set(np.round(flipped[:, 4], 6)) == {12.0 + s * 2.0 for s in FLIP_SHIFTS}
+    np.testing.assert_allclose(flipped[:, 3], -0.025)
     # the residual of a perfect fit is flat, of flat water the target itself (mean 1)
     t = np.random.default_rng(0).uniform(0.5, 1.5, (16, 16))
     np.testing.assert_allclose(residual_target(t, 3 * t), 1.0)
