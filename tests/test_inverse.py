@@ -212,3 +212,34 @@ def test_jaxcaustics_does_not_import_inverse():
     code = "import sys, jaxcaustics, jaxcaustics.cli; print('inverse' in sys.modules)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.strip() == "False", r.stderr
+
+
+def test_programs_store_and_reload_exported_artefacts(tmp_path, monkeypatch):
+    # inverse._programs without JAX's persistent cache (the suite leaves it off): the folder
+    # patched in; a first call exports and writes the artefact, a fresh program (a second
+    # run) reads it back, the results agree with plain jit; new static arguments, new file
+    import equinox as eqx
+
+    from inverse import _programs
+
+    monkeypatch.setattr(_programs, "_folder", lambda: tmp_path)
+
+    def fn(x, k, scale):
+        q, r = jnp.linalg.qr(x)  # LAPACK custom calls, as lineax's QR in the stage solves
+        return jnp.sum(r) * scale + k, q
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(6, 3)), jnp.float32)
+    first = _programs.program("t", fn)(x, 2, jnp.float32(1.5))
+    files = list(tmp_path.glob("t-*.bin"))
+    assert len(files) == 1
+    again = _programs.program("t", fn)
+    monkeypatch.setattr(_programs, "_export", lambda *a: pytest.fail("exported again"))
+    second = again(x, 2, jnp.float32(1.5))
+    ref = eqx.filter_jit(fn)(x, 2, jnp.float32(1.5))
+    for a, b, c in zip(first, second, ref):
+        np.testing.assert_allclose(a, c, rtol=1e-6)
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.undo()
+    monkeypatch.setattr(_programs, "_folder", lambda: tmp_path)
+    _programs.program("t", fn)(x, 3, jnp.float32(1.5))  # a static argument changed
+    assert len(list(tmp_path.glob("t-*.bin"))) == 2
