@@ -16,7 +16,7 @@ import textwrap
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TIMEOUT = 600  # seconds per subprocess
+TIMEOUT = 1500  # seconds per subprocess: a hang guard (quiet ~60 s; 598 s was seen at load 15)
 
 # The batches both set-ups fit (16², tiny: the cost is compiling), and what they report.
 BATCHES = textwrap.dedent(
