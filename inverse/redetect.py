@@ -8,8 +8,8 @@ same program as the starts') picks the `PICKS` strongest drops in `1 + target �
 fitted drop in turn is replaced by each pick (strength × `STRENGTHS`, fall time shifted by
 `SHIFTS` of the filter's age stride; or its sign flipped, `FLIP_SHIFTS`), all candidates scored in one batched forward pass (the
 re-seed's program, `inverse.reseed.candidate_losses`, padded to its candidate count so
-nothing new compiles). The stage is solved again from the best candidate and the result kept
-only where its loss is lower.
+nothing new compiles). The stage is solved again from the best candidate of each sign (the
+pick as found, and flipped) and the better result kept only where its loss is lower.
 """
 
 from __future__ import annotations
@@ -47,14 +47,15 @@ def replacements(theta: np.ndarray, picks: np.ndarray, n: int, steps: int, strid
     """`(C, M, K)` candidates: `θ` `(M, K)` (`n`² water) with one drop replaced by one pick
     (rows `(x, z, radius, strength, fall_time, …)`), over `STRENGTHS` and (with fall times,
     `K = 5`) `SHIFTS × stride` updates, and with the pick's sign flipped at `FLIP_SHIFTS`
-    radii (in cells) of updates; clipped inside `bounds`."""
+    radii (in cells) of updates; clipped inside `bounds`. Also **returns** `(C,)` flags: which
+    candidates carry the pick with its sign flipped."""
     m, kc = theta.shape
     shifts = SHIFTS if kc == 5 else (0.0,)
     flips = FLIP_SHIFTS if kc == 5 else (0.0,)
     lo, hi = (float(v) for v in np.asarray(bounds.strength))
     rlo, rhi = (float(v) for v in np.asarray(bounds.radius))
     c = 0.95 * float(np.asarray(bounds.center))
-    out = []
+    out, flipped = [], []
     for row in picks:
         cells = row[2] * n / 2.0
         options = ([(f, sh * stride) for f in STRENGTHS for sh in shifts]
@@ -68,7 +69,8 @@ def replacements(theta: np.ndarray, picks: np.ndarray, n: int, steps: int, strid
                 if kc == 5:
                     t[j, 4] = np.clip(row[4] + dt, 0.0, max(steps - 1, 0))
                 out.append(t)
-    return np.asarray(out).reshape(-1, m, kc)
+                flipped.append(f < 0)
+    return np.asarray(out).reshape(-1, m, kc), np.asarray(flipped, bool)
 
 
 def redetect(p, k: int, outcome: dict, solve_one, verbose: bool = False):
@@ -92,18 +94,26 @@ def redetect(p, k: int, outcome: dict, solve_one, verbose: bool = False):
         return None
     theta = host_constrain(z, bounds, steps)
     stride = max(1.0, steps / AGE_FRAMES)
-    cands = replacements(theta, picks, p.n, steps, stride, bounds)
+    cands, flipped = replacements(theta, picks, p.n, steps, stride, bounds)
     count = candidate_count(m, kc)  # the re-seed's: the same compiled program
-    cands = cands[:count]
+    cands, flipped = cands[:count], flipped[:count]
     if cands.shape[0] < count:
         cands = np.concatenate([cands, np.repeat(cands[:1], count - cands.shape[0], axis=0)])
+        flipped = np.concatenate([flipped, np.repeat(flipped[:1], count - flipped.shape[0])])
     losses = run.losses(k, host_unconstrain(cands, bounds, steps), np.ones(m))
     losses = np.where(np.isfinite(losses), losses, np.inf)
-    best = int(np.argmin(losses))
-    if not np.isfinite(losses[best]):
-        return None
-    out = solve_one(host_unconstrain(cands[best], bounds, steps))
-    if verbose:
-        print(f"  redetect stage {k}: loss {outcome['loss']:.3e}, best replacement "
-              f"{losses[best]:.3e}, re-solved {out['loss']:.3e}")
-    return out if out["loss"] < outcome["loss"] else None
+    # the best candidate of each sign is solved: unsolved, a pick's wrong-sign look-alike can
+    # rank first (a hard pool's dent 9 updates early for a bump), and solving decides
+    best_out = None
+    for group in (~flipped, flipped):
+        if not np.any(group & np.isfinite(losses)):
+            continue
+        best = int(np.argmin(np.where(group, losses, np.inf)))
+        out = solve_one(host_unconstrain(cands[best], bounds, steps))
+        if verbose:
+            print(f"  redetect stage {k}: loss {outcome['loss']:.3e}, best replacement "
+                  f"{'flipped ' if flipped[best] else ''}{losses[best]:.3e}, re-solved "
+                  f"{out['loss']:.3e}")
+        if out["loss"] < (best_out or outcome)["loss"]:
+            best_out = out
+    return best_out

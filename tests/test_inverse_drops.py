@@ -211,11 +211,12 @@ def test_redetect_candidates_replace_one_drop_each():
 
     theta = np.array([[0.1, 0.2, 0.1, 0.02, 5.0], [-0.3, 0.4, 0.12, -0.03, 9.0]])
     picks = np.array([[0.5, -0.5, 0.1, 0.025, 12.0, 1.0]])
-    c = replacements(theta, picks, 40, 30, 2.0, inv.Bounds())
+    c, is_flipped = replacements(theta, picks, 40, 30, 2.0, inv.Bounds())
     assert c.shape == (2 * (len(STRENGTHS) * len(SHIFTS) + len(FLIP_SHIFTS)), 2, 5)
     changed = np.any(c != theta[None], axis=2)  # (C, M): exactly one drop per candidate
     assert np.all(changed.sum(axis=1) == 1)
     new = c[changed]
+    np.testing.assert_array_equal(is_flipped, new[:, 3] < 0)  # the pick is a bump
     assert np.allclose(new[:, :2], [0.5, -0.5])
     same, flipped = new[new[:, 3] > 0], new[new[:, 3] < 0]
     assert set(np.round(same[:, 4], 6)) == {12.0 + s * 2.0 for s in SHIFTS}
