@@ -77,7 +77,7 @@ def redetect(p, k: int, outcome: dict, solve_one, verbose: bool = False):
     """Try problem `p`'s stage-`k` outcome (a `Stages` dict with `z`, `image`, `loss`) with
     one drop replaced by a drop found in its residual; **returns** the re-solved outcome
     where its loss is lower, else `None`."""
-    from .drops import filter_candidates
+    from .starts import filter_candidates
     from .init import AGE_FRAMES
     from .reseed import candidate_count
 
