@@ -51,15 +51,33 @@ def _accepted_loss(state):
     return jnp.sum(res * res)
 
 
+def jacobi_scale(residual, y0, args):
+    """Marquardt's variable scaling: `d`, shaped like `y0`, the norms of the columns of the
+    residual's Jacobian at `y0` (one forward-mode Jacobian), floored at `1e-3` of the largest
+    (columns that are zero, such as a drop masked out, get that floor; all zero: 1).
+
+    `optimistix.LevenbergMarquardt` damps its Gauss–Newton step with `λ·I`, so a parameter
+    whose column is small (a weak drop's strength and radius) moves by `~gᵢ/λ` per step and
+    crawls: measured on a 128² tracer target with eight drops, the loss fell 0.2 % per step for
+    60 steps with one strength still 31 % off. Solved for `d·y`, every column has unit norm at
+    the start; the same fit converged in 6 steps to 3.4 %."""
+    jac = jax.jacfwd(lambda y: residual(y, args))(y0)
+    d = jnp.sqrt(jnp.sum(jac * jac, axis=tuple(range(jac.ndim - y0.ndim))))
+    d = jnp.maximum(d, 1e-3 * jnp.max(d))
+    return jax.lax.stop_gradient(jnp.where(d > 0, d, jnp.ones_like(d)))
+
+
 def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol: float = 1e-3,
-          floor=0.0, f_struct=None):
+          floor=0.0, f_struct=None, scale: bool = False):
     """Minimise `sum(residual(y, args)²)` from `y0`.
 
     With `stall = s > 0` the solve also ends, as converged, once the loss has fallen by less
     than `stall_rtol` (relative) over the last `s` steps (the floor of a noisy or quantised
     target, where float32 steps never meet the solver's own tolerances), and once the loss
     is at most `floor` (an absolute tolerance on the loss; a traced scalar). `f_struct`, the
-    residual's `jax.ShapeDtypeStruct`, saves a trace of `residual` when given.
+    residual's `jax.ShapeDtypeStruct`, saves a trace of `residual` when given. `scale`
+    (static; least-squares solvers, few parameters): solve in the coordinates `d·y` of
+    `jacobi_scale` (the solution and the history are the same quantities, unscaled).
 
     The residual is traced twice (the solver's `init` and `step`): the losses of the history
     come from the solver's state where it keeps the accepted residual (least-squares solvers;
@@ -70,6 +88,11 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
     `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded
     (all NaN when no step ran).
     """
+    if scale and not is_minimiser(solver):
+        d = jacobi_scale(residual, y0, args)
+        y, status, k, history = solve(solver, lambda u, a: residual(u / d, a), y0 * d, args,
+                                      max_steps, stall, stall_rtol, floor, f_struct)
+        return y / d, status, k, history
     if is_minimiser(solver):
 
         def fn(y, a):

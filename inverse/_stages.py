@@ -20,6 +20,7 @@ import numpy as np
 
 import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
+from jaxcaustics.caustics import model_refine
 
 from ._solve import blur, blur_matrix, host_blur_matrix, make_solver, solve
 from .losses import residual as image_residual, saturate
@@ -32,7 +33,9 @@ from .targets import resample
 
 
 class StageConfig(eqx.Module):
-    """The static part of a stage (its shapes): water grid, updates, map size, solver steps."""
+    """The static part of a stage (its shapes): water grid, updates, map size, solver steps,
+    and the caustics' cubic refinement (`model_refine` of the fit's full water grid, at every
+    stage of it)."""
 
     n: int = eqx.field(static=True)
     steps: int = eqx.field(static=True)
@@ -42,6 +45,7 @@ class StageConfig(eqx.Module):
     max_steps: int = eqx.field(static=True)
     stall: int = eqx.field(static=True, default=0)
     stall_rtol: float = eqx.field(static=True, default=1e-3)
+    refine: int = eqx.field(static=True, default=1)
 
 
 def stage_theta(z, mask, bounds, config: StageConfig):
@@ -55,7 +59,7 @@ def stage_theta(z, mask, bounds, config: StageConfig):
 def stage_image(z, mask, blur_m, water, optics, bounds, level, config: StageConfig):
     """The stage's model caustic `(R_k, R_k)`: rendered, saturated like the target, blurred."""
     theta = stage_theta(z, mask, bounds, config)
-    img = render_drops(theta, config.n, config.steps, water, optics, config.resolution)
+    img = render_drops(theta, config.n, config.steps, water, optics, config.resolution, config.refine)
     return blur(saturate(img, level), blur_m)
 
 
@@ -65,7 +69,8 @@ def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, s
 
     `mask` `(M,)` multiplies the strengths (0 pins a drop out: `--drops auto` shares one
     program across drop counts); `level` is the target's saturation level (`inf`: none);
-    the solve ends, converged, once the loss is at most `floor`."""
+    the solve ends, converged, once the loss is at most `floor`. It runs in Jacobi-scaled
+    coordinates (`inverse._solve.jacobi_scale`)."""
 
     def residual(z, args):
         target, blur_m, water, optics, bounds, level, mask = args
@@ -75,7 +80,7 @@ def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, s
     args = (target, blur_m, water, optics, bounds, level, mask)
     f_struct = jax.ShapeDtypeStruct((config.resolution**2,), z0.dtype)
     z, status, k, hist = solve(solver, residual, z0, args, config.max_steps, config.stall,
-                               config.stall_rtol, floor, f_struct)
+                               config.stall_rtol, floor, f_struct, scale=True)
     img = stage_image(z, mask, blur_m, water, optics, bounds, level, config)
     r = image_residual(img, target, brightness_independent=config.brightness_independent)
     return z, status, k, hist, jnp.sum(r * r), img
@@ -168,7 +173,7 @@ class Stages:
                 floor=jnp.asarray(CONVERGED_ERROR**2 * float(np.mean((t / t.mean() - 1) ** 2)),
                                   dtype),
                 config=StageConfig(n // fk, max(1, round(steps / fk)) if steps else 0, steps, rk,
-                                   bool(bi), max_steps, STALL_STEPS, STALL_RTOL),
+                                   bool(bi), max_steps, STALL_STEPS, STALL_RTOL, model_refine(n)),
             ))
         self.optics, self.bounds = optics, bounds
         self.level = jnp.asarray(level, dtype)

@@ -173,11 +173,12 @@ def pool_target(rows: np.ndarray, n: int, steps: int, source: str) -> np.ndarray
     the relative irradiance, `jaxcaustics simulate --caustics`), from `source`."""
     import jaxcaustics as jc
     from jaxcaustics import reference
+    from jaxcaustics.caustics import model_refine
 
     drops = jc.Drops(rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4].astype(np.int32))
     h = jc.simulate(jc.rest_state(n), jc.WaterParams(), steps, drops=drops).height
     if source == "simulator":
-        img = np.asarray(jc.floor_caustics(h, resolution=n), np.float64)
+        img = np.asarray(jc.floor_caustics(h, resolution=n, refine=model_refine(n)), np.float64)
     elif source == "reference":
         img = np.asarray(reference.floor_caustics(h, resolution=n, photons_per_pixel=16),
                          np.float64)

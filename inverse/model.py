@@ -1,5 +1,8 @@
 """The forward model of a drop fit: drop parameters → water → floor caustics (traced code).
 
+The caustics go through the heights' cubic refinement up to 128² water
+(`jaxcaustics.caustics.model_refine`): the fits' targets are photon-traced or photographed.
+
 `θ` rows are `(x, z, radius, strength[, fall_time])` (see `inverse.params`). Without a fall
 time every drop lands on the initial (flat, resting) water, then `steps` updates run. With a
 fractional fall time `τ` a drop is relaxed into two drops at the updates `⌊τ⌋` and `⌊τ⌋ + 1`
@@ -12,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxcaustics as jc
+from jaxcaustics.caustics import model_refine
 from jaxcaustics._checks import as_float_array, check_grid_size, check_int
 from jaxcaustics.water import Drops, WaterState, _check_params, drop_profile
 
@@ -55,8 +59,10 @@ def drop_heights(theta, n: int, steps: int, water: jc.WaterParams | None = None)
     return jc.simulate(jc.rest_state(n, dtype), water, steps, drops=drops).height
 
 
-def caustics(height, optics: Optics, resolution: int, samples: int | None = None) -> jnp.ndarray:
-    """Floor caustics `(R, R)` of `height` under `optics` (relative irradiance)."""
+def caustics(height, optics: Optics, resolution: int, samples: int | None = None,
+             refine: int = 1) -> jnp.ndarray:
+    """Floor caustics `(R, R)` of `height` under `optics` (relative irradiance); `refine`
+    static (`jaxcaustics.floor_caustics`)."""
     if not isinstance(optics, Optics):
         raise TypeError(f"optics must be an inverse.Optics, got {type(optics).__name__}")
     height = as_float_array("height", height, ndim=2, finite=False)
@@ -69,10 +75,15 @@ def caustics(height, optics: Optics, resolution: int, samples: int | None = None
         resolution=resolution,
         fresnel=optics.fresnel,
         samples=samples,
+        refine=refine,
     )
 
 
-def render_drops(theta, n: int, steps: int, water, optics: Optics, resolution: int):
+def render_drops(theta, n: int, steps: int, water, optics: Optics, resolution: int,
+                 refine: int | None = None):
     """Floor caustics `(R, R)` of drops `θ` `(M, 4|5)` after `steps` updates on `(n, n)` water
-    (`water` may be `None`: the paper's `WaterParams()`)."""
-    return caustics(drop_heights(theta, n, steps, water), optics, resolution)
+    (`water` may be `None`: the paper's `WaterParams()`), through the heights' cubic
+    refinement `refine` (static; default `jaxcaustics.caustics.model_refine(n)`: 2 up to
+    128² water)."""
+    refine = model_refine(n) if refine is None else refine
+    return caustics(drop_heights(theta, n, steps, water), optics, resolution, refine=refine)

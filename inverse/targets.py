@@ -101,7 +101,8 @@ def synthetic_target(
     resolution: int | None = None,
     dtype=None,
 ) -> np.ndarray:
-    """The caustic that known drops throw: `floor_caustics(simulate(rest_state(n), …).height)`.
+    """The caustic that known drops throw: `floor_caustics(simulate(rest_state(n), …).height)`,
+    refined as the fits model it (`jaxcaustics.caustics.model_refine`).
 
     **Arguments:** `drops`, a `jaxcaustics.Drops` schedule (world units) or a `(M, 4)` array
     of rows `(x, z, radius, strength)`; `n` water grid; `steps` updates; `resolution` R;
@@ -110,6 +111,8 @@ def synthetic_target(
     **Returns:** `(R, R)` relative irradiance (not renormalised).
     """
     import jax.numpy as jnp
+
+    from jaxcaustics.caustics import model_refine
 
     from .model import caustics
 
@@ -128,7 +131,7 @@ def synthetic_target(
     dtype = dtype or jnp.result_type(float)
     state = jc.rest_state(n, dtype)
     h = jc.simulate(state, water, steps, drops=drops).height
-    return np.asarray(caustics(h, optics, resolution))
+    return np.asarray(caustics(h, optics, resolution, refine=model_refine(n)))
 
 
 def logo_target(resolution: int = 128, *, background: float = 0.3) -> np.ndarray:

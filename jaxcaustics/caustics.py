@@ -25,8 +25,8 @@ Two ways to deposit a footprint's flux (the static `method`):
   (`jaxcaustics.triangles`): right where footprints shear or fold; reverse mode only.
 
 `refine=f` first resamples the heights on the `(f·N)²` grid by their cubic B-spline interpolant
-(`jaxcaustics._refine`), so that footprints follow the curvature between the samples (reverse
-mode only for `f > 1`).
+(`jaxcaustics._refine`), so that footprints follow the curvature between the samples (two
+matrix products: both modes of differentiation, as the `"box"` method has).
 """
 
 from __future__ import annotations
@@ -57,6 +57,23 @@ from .surface import check_lit_surface, corner_slopes, normal_components
 
 DEFAULT_LIGHT = (0.0, -1.0, 0.0)
 METHODS = ("box", "points", "triangles")
+
+
+MODEL_REFINE_MAX_N = 128
+"""`model_refine(n)` refines water grids up to this size."""
+
+
+def model_refine(n: int) -> int:
+    """The cubic refinement (`floor_caustics(refine=…)`) with which the droplet fits model
+    caustics (`inverse.render_drops`) and `jaxcaustics simulate --caustics` writes them: 2
+    for water grids up to `MODEL_REFINE_MAX_N`², 1 above.
+
+    At 128² water the bilinear mesh's strength bias is what fails fits to photon-traced
+    targets: a drop's best-fitting strength against the exact tracer's caustic is up to 12.6 %
+    high unrefined, 3.9 % refined (three 128² pools, each drop's strength scanned); the test
+    suite's caustic error at 128² → 256² is 9.9 % unrefined, 4.6 % refined. At 256² the bias is
+    ≤ 5 % unrefined, and refining would cost 4× the forward map."""
+    return 2 if n <= MODEL_REFINE_MAX_N else 1
 
 
 def default_samples(n: int, resolution: int, method: str = "points") -> int:

@@ -54,6 +54,7 @@ def cmd_simulate(args) -> int:
     import jaxcaustics as jc
     from jaxcaustics.image import caustics_to_image, check_writable, heights_to_image
     from jaxcaustics.drops import default_drops
+    from jaxcaustics.caustics import model_refine
 
     with option("--out"):
         out = check_writable(args.out, 1)
@@ -78,7 +79,8 @@ def cmd_simulate(args) -> int:
 
     def caustic_map(height):
         with option("--caustics"):
-            return np.asarray(jc.floor_caustics(height, depth=args.depth, resolution=resolution))
+            return np.asarray(jc.floor_caustics(height, depth=args.depth, resolution=resolution,
+                                                refine=model_refine(height.shape[-1])))
 
     def write(name, path, image):
         with option(name):

@@ -1,6 +1,6 @@
 """floor_caustics(refine=f): the heights resampled by their cubic B-spline interpolant before
 refraction. The resampling against `analytic.Interpolated`, flat water exactly 1, flux
-conservation, gradients (reverse mode, float64), and accuracy against the reference tracer."""
+conservation, gradients (float64), and accuracy against the reference tracer."""
 
 import functools
 
@@ -53,11 +53,14 @@ _MAPS = {m: functools.partial(_refined_map, method=m) for m in ("box", "triangle
 
 @pytest.mark.parametrize("method,amplitude", [("box", 0.01), ("triangles", 0.01), ("triangles", 0.12)])
 def test_grads_wrt_heights(method, amplitude):
-    """Away from folds, and past one (amplitude 0.12 at width 0.2 folds at depth 1)."""
+    """Away from folds, and past one (amplitude 0.12 at width 0.2 folds at depth 1). The
+    refinement is two matrix products, so `"box"` keeps both modes (the drop fits' LM
+    linearises in forward mode); `"triangles"` is reverse mode only."""
     x, z = jc.mesh(6, jnp.float64)
     h = amplitude * jnp.exp(-((x - 0.07) ** 2 + (z + 0.03) ** 2) / (2 * 0.2**2)) + 0.002 * random_surface(6, 3)
 
-    check_grads64(_MAPS[method], (h,), modes=("rev",))  # one function per method: one compile
+    modes = ("fwd", "rev") if method == "box" else ("rev",)
+    check_grads64(_MAPS[method], (h,), modes=modes)  # one function per method: one compile
 
 
 def test_refine_lowers_the_error_on_a_folded_bump():

@@ -390,7 +390,8 @@ def test_simulate_writes_floor_caustics(tmp_path):
     args = ["simulate", "--size", "32", "--steps", "8", "--out", str(out), "--caustics", str(floor),
             "--resolution", "48", "--depth", "0.5", "--quiet"]
     assert cli.main(args) == 0
-    expect = jc.floor_caustics(_reference(32, 8).height, resolution=48, depth=0.5)
+    # refined as the drop fits model it (`model_refine`: 2 up to 128² water)
+    expect = jc.floor_caustics(_reference(32, 8).height, resolution=48, depth=0.5, refine=2)
     np.testing.assert_allclose(jc.read_image(floor), np.asarray(expect), **F32)
     assert float(np.max(expect)) > 1.01  # the drops throw a visible caustic
 

@@ -2,7 +2,7 @@
 
 For water `N` and map `R` (and each method option: the splat `method` where the library has
 several, `samples` at its default, twice it at N = 256, and `refine=2`, the heights' cubic
-B-spline refinement, for `box` and `triangles` at half the largest N), the table gives the median time per call
+B-spline refinement, for `box` and `triangles` at every N up to `REFINE_MAX_N`), the table gives the median time per call
 after jit (float32, 2 CPU cores here), compile times apart, the reverse-mode gradient (with
 respect to the heights, of `sum(map²)`) as a multiple of the forward call, and the caustic
 error `‖a − b‖ / ‖b − 1‖` (plain relative L2 `‖a − b‖ / ‖b‖` beside it) against the exact
@@ -45,6 +45,7 @@ PHOTONS, QUICK_PHOTONS = 256, 16  # per pixel at the largest R, per seed
 SEEDS = (0, 1)
 TIME_BUDGET_S, QUICK_TIME_BUDGET_S = 0.6, 0.15  # per configuration and measurement
 SMOOTH = ("bump_weak", "bump", "sines")  # fold-free analytic surfaces
+REFINE_MAX_N = 256  # refine=2 rows up to this N (at 512² water it would be a 1024² mesh)
 
 
 def _timeit(fn, arg, budget, min_reps=3, max_reps=40):
@@ -254,7 +255,7 @@ def main(args) -> int:
             for r in rs:
                 s0 = caustics.default_samples(n, r, method)
                 options = ((s0, True, 1),) if quick or n != 256 else ((s0, True, 1), (2 * s0, False, 1))
-                if n == max(ns) // 2 and method != "points":  # the heights' cubic refinement
+                if n <= REFINE_MAX_N and method != "points":  # the heights' cubic refinement
                     options += ((s0, False, 2),)
                 for s, is_default, refine in options:
                     kw = dict(resolution=r, samples=s, method=method, refine=refine)
