@@ -148,6 +148,14 @@ CONVERGED_ERROR = 0.02
 """A stage also ends, as converged, once its loss is at most `CONVERGED_ERROR²` times flat
 water's (a caustic error of 2 % at the stage's resolution): an absolute tolerance."""
 
+REDETECT_ROUNDS, REDETECT_CONTINUE = 3, 0.5
+"""A last stage still not matched re-detects (`inverse.redetect`, then a re-seed) up to
+`REDETECT_ROUNDS` times, a round after the first only when the round before brought the loss
+to at most `REDETECT_CONTINUE` of where it started: each round replaces one drop, and an
+eight-drop pool at 128² (hard pool case 8) had two left to find (the first round took its
+loss from 2.6e-2 to 4.9e-3). A round that gains less (the photon noise of a traced target)
+ends them."""
+
 COARSE_ACCEPT = 0.25
 """Starts are tried in order; once one reaches a coarse loss below this fraction of flat
 water's, the remaining starts of that stage are skipped (the coarse water's own dispersion
@@ -286,7 +294,8 @@ def descend(problems, zs, first, solve) -> list:
     one reaches `COARSE_ACCEPT` of flat water's loss; the best of a stage is re-seeded where
     `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start),
     and the last stage's, if still not matched, gets a drop re-detected in its residual
-    (`inverse.redetect`, kept only where it lowers the loss, then re-seeded again);
+    (`inverse.redetect`, kept only where it lowers the loss, then re-seeded again; up to
+    `REDETECT_ROUNDS` rounds while each halves the loss);
     the last stage refines the best.
 
     `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,
@@ -339,14 +348,22 @@ def descend(problems, zs, first, solve) -> list:
                     if better is not None:
                         outs[b].append(better)
                         o = better
-                    if last and wants_reseed(problems[b], k, o["loss"]):
+                    for _ in range(REDETECT_ROUNDS if last else 0):
+                        start = o["loss"]
+                        if not wants_reseed(problems[b], k, start):
+                            break
                         found = redetect(problems[b], k, o, one, problems[b].verbose)
-                        if found is not None:  # the new drop may start with the wrong sign
-                            outs[b].append(found)
-                            again = reseed(problems[b], k, found["z"], found["loss"], one,
-                                           problems[b].verbose)
-                            if again is not None:
-                                outs[b].append(again)
+                        if found is None:
+                            break
+                        outs[b].append(found)  # the new drop may start with the wrong sign
+                        o = found
+                        again = reseed(problems[b], k, found["z"], found["loss"], one,
+                                       problems[b].verbose)
+                        if again is not None:
+                            outs[b].append(again)
+                            o = again
+                        if o["loss"] > REDETECT_CONTINUE * start:
+                            break
             stage_seconds.append(time.perf_counter() - t_stage)
             for b, p in enumerate(problems):
                 losses = np.asarray([o["loss"] for o in outs[b]])
