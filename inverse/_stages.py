@@ -148,13 +148,13 @@ CONVERGED_ERROR = 0.02
 """A stage also ends, as converged, once its loss is at most `CONVERGED_ERROR²` times flat
 water's (a caustic error of 2 % at the stage's resolution): an absolute tolerance."""
 
-REDETECT_ROUNDS, REDETECT_CONTINUE = 3, 0.5
+REDETECT_ROUNDS, REDETECT_CONTINUE = 3, 0.8
 """A last stage still not matched re-detects (`inverse.redetect`, then a re-seed) up to
 `REDETECT_ROUNDS` times, a round after the first only when the round before brought the loss
 to at most `REDETECT_CONTINUE` of where it started: each round replaces one drop, and an
 eight-drop pool at 128² (hard pool case 8) had two left to find (the first round took its
-loss from 2.6e-2 to 4.9e-3). A round that gains less (the photon noise of a traced target)
-ends them."""
+loss from 2.6e-2 to 4.9e-3, the second to 3.1e-5). A round that gains less (at the photon
+noise of a traced target) ends them."""
 
 COARSE_ACCEPT = 0.25
 """Starts are tried in order; once one reaches a coarse loss below this fraction of flat
@@ -295,7 +295,7 @@ def descend(problems, zs, first, solve) -> list:
     `wants_reseed` says (`inverse.reseed`; its outcome joins the stage's as one more start),
     and the last stage's, if still not matched, gets a drop re-detected in its residual
     (`inverse.redetect`, kept only where it lowers the loss, then re-seeded again; up to
-    `REDETECT_ROUNDS` rounds while each halves the loss);
+    `REDETECT_ROUNDS` rounds while each lowers the loss by a fifth);
     the last stage refines the best.
 
     `problems` are `inverse.drops` set-ups (`schedule`, `run` (`Stages`), `bounds`, `steps`,

@@ -232,8 +232,8 @@ def fit_drops(
       batched forward pass, `inverse.reseed`) and solve again from the best (default `True`);
       a last stage still not matched then replaces, in turn, each drop by one the matched
       filter finds in the residual `target − fit` and solves again from the best
-      (`inverse.redetect`), kept only where the loss falls; again while a round halves the
-      loss, at most `REDETECT_ROUNDS` (3) rounds.
+      (`inverse.redetect`), kept only where the loss falls; again while a round lowers the
+      loss by a fifth (`REDETECT_CONTINUE`), at most `REDETECT_ROUNDS` (3) rounds.
 
     **Returns:** a `DropFit`.
     """

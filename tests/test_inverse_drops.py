@@ -206,6 +206,23 @@ def test_redetect_replaces_a_missed_drop_from_the_residual():
     np.testing.assert_allclose(got[:, 3], true[:, 3], rtol=0.1)
 
 
+def test_redetect_rounds_find_two_missed_drops():
+    # two of three drops started far from where they should be: one re-detection round finds
+    # one (the loss about halves), the next round the other (REDETECT_ROUNDS)
+    n, steps = 48, 30
+    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0],
+                     [0.3, 0.45, 0.11, -0.028, 6.0]])
+    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
+    target = inv.synthetic_target(drops, n, steps)
+    start = true.copy()
+    start[1, :2], start[2, :2] = (-0.45, -0.55), (-0.6, 0.6)
+    fit = inv.fit_drops(target, 3, steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    assert fit.successful, (fit.result, fit.caustic_error)
+    got = _matched(true, fit.theta)
+    np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.02)
+    np.testing.assert_allclose(got[:, 3], true[:, 3], rtol=0.1)
+
+
 def test_redetect_candidates_replace_one_drop_each():
     from inverse.redetect import FLIP_SHIFTS, SHIFTS, STRENGTHS, replacements, residual_target
 
