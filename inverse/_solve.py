@@ -52,7 +52,7 @@ def _accepted_loss(state):
 
 
 def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol: float = 1e-3,
-          floor=0.0, f_struct=None):
+          floor=0.0, f_struct=None, *, return_residual: bool = False):
     """Minimise `sum(residual(y, args)²)` from `y0`.
 
     With `stall = s > 0` the solve also ends, as converged, once the loss has fallen by less
@@ -68,7 +68,9 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
     **Returns:** `(y, status, steps, history)`: the solution; `status` an int32 (0 successful,
     1 max steps reached, 2 non-finite, 3 other failure); the number of steps; the loss
     `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded
-    (all NaN when no step ran).
+    (all NaN when no step ran). With `return_residual`, also the residual at `y` (read from
+    the solver's state where it keeps the accepted one, as the history is, so a caller needs
+    no further evaluation of `residual`; evaluated again otherwise).
     """
     if is_minimiser(solver):
 
@@ -129,7 +131,10 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
         jnp.where(term, 0, 1),
         jnp.where(result == optx.RESULTS.nonfinite, 2, 3),
     ).astype(jnp.int32)
-    return y, status, k, history
+    if not return_residual:
+        return y, status, k, history
+    r = st.f_info.residual if from_state else residual(y, args)
+    return y, status, k, history, r
 
 
 STATUS = ("successful", "max_steps_reached", "nonfinite", "failed")

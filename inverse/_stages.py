@@ -22,7 +22,7 @@ import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
 
 from ._solve import blur, blur_matrix, host_blur_matrix, make_solver, solve
-from .losses import residual as image_residual, saturate
+from .losses import normalise, residual as image_residual, saturate
 from ._programs import program
 from .model import render_drops
 from .params import constrain, host_constrain
@@ -65,7 +65,9 @@ def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, s
 
     `mask` `(M,)` multiplies the strengths (0 pins a drop out: `--drops auto` shares one
     program across drop counts); `level` is the target's saturation level (`inf`: none);
-    the solve ends, converged, once the loss is at most `floor`."""
+    the solve ends, converged, once the loss is at most `floor`. The returned image is the
+    solution's, read back from the solver's accepted residual (no forward pass after the
+    solve): normalised to mean 1 with the brightness-independent loss, as the target is."""
 
     def residual(z, args):
         target, blur_m, water, optics, bounds, level, mask = args
@@ -74,10 +76,12 @@ def stage_solve(z0, mask, target, blur_m, water, optics, bounds, level, floor, s
 
     args = (target, blur_m, water, optics, bounds, level, mask)
     f_struct = jax.ShapeDtypeStruct((config.resolution**2,), z0.dtype)
-    z, status, k, hist = solve(solver, residual, z0, args, config.max_steps, config.stall,
-                               config.stall_rtol, floor, f_struct)
-    img = stage_image(z, mask, blur_m, water, optics, bounds, level, config)
-    r = image_residual(img, target, brightness_independent=config.brightness_independent)
+    z, status, k, hist, r = solve(solver, residual, z0, args, config.max_steps, config.stall,
+                                  config.stall_rtol, floor, f_struct, return_residual=True)
+    # `image_residual` is `(image − target) / R` of the normalised pair: invert it
+    rk = config.resolution
+    base = normalise(target) if config.brightness_independent else target
+    img = r.reshape(rk, rk) * jnp.sqrt(jnp.asarray(rk * rk, r.dtype)) + base
     return z, status, k, hist, jnp.sum(r * r), img
 
 
@@ -149,6 +153,11 @@ water's, the remaining starts of that stage are skipped (the coarse water's own 
 leaves about 0.2 at the true drops of the default pool)."""
 
 
+PREFETCH_THREADS = 2
+"""Background threads of `Stages.prefetch` (the machine this was tuned on has 2 cores: the
+round trip's two stage programs then compile at once, 8 and 9 s of one core each)."""
+
+
 class Stages:
     """Per-stage data (targets, blur, coarse water, configuration) built once; `run(k, z,
     mask)` solves stage `k` from one start through its compiled program."""
@@ -188,8 +197,9 @@ class Stages:
 
     def prefetch(self, m: int, columns: int, reseed: bool = False) -> None:
         """Trace, lower and compile (or load from the persistent cache) the programs a fit of
-        `m` drops (`columns` 4 or 5) will call, in a background thread, in the order it calls
-        them: each stage's solve, then (with `reseed`) the coarse stages' re-seed
+        `m` drops (`columns` 4 or 5) will call, in `PREFETCH_THREADS` background threads, in
+        the order it calls them (XLA compiles one program on one core: the stages' compiles
+        run side by side): each stage's solve, then (with `reseed`) the coarse stages' re-seed
         (`inverse.reseed`; off by default: a coarse stage re-seeds only when its fit is poor,
         `wants_reseed`, and compiling it for nothing takes a core from the fit). The
         fit's own work (starts, earlier stages' solves) runs meanwhile: XLA releases Python
@@ -201,7 +211,7 @@ class Stages:
 
         if m == 0:
             return
-        pool = ThreadPoolExecutor(1, thread_name_prefix="inverse-prefetch")
+        pool = ThreadPoolExecutor(PREFETCH_THREADS, thread_name_prefix="inverse-prefetch")
         z, mask = np.zeros((m, columns)), np.ones(m)
         zs = np.zeros((candidate_count(m, columns), m, columns))
         last = len(self.stages) - 1
@@ -212,8 +222,9 @@ class Stages:
             if reseed and k < last:
                 self._ready[("reseed", k)] = pool.submit(
                     lambda k=k: candidate_losses.prepare(*self._candidate_args(k, zs, mask)))
-        # the result's SSIM (scikit-image's metrics import scipy.stats: ~1 s) while stages run
-        pool.submit(importlib.import_module, "skimage.metrics")
+        # the result's SSIM (scikit-image's structural_similarity and scipy.ndimage, ~0.3 s)
+        # while the stages run; `skimage.metrics` loads its submodules lazily, on attribute
+        pool.submit(lambda: importlib.import_module("skimage.metrics").structural_similarity)
         pool.shutdown(wait=False)
 
     def _wait(self, key) -> None:

@@ -15,6 +15,26 @@ MAX_SIZE = 46340  # N² cells stay below 2**31 (int32 indices)
 FREEFORM_SIZE = 128  # --freeform's grid when --size is not given (drop fits take the target's)
 
 
+PLOT_MODULES = ("matplotlib.figure", "matplotlib.backends.backend_agg", "matplotlib.colorbar")
+"""What drawing `--plot` imports (~0.4 s), imported in a background thread while the fit runs."""
+
+
+def _import_in_background(modules) -> None:
+    """Import `modules` in a daemon thread (the fit's XLA work releases Python meanwhile); an
+    import that fails there is simply done again, and raises, where it is needed."""
+    import importlib
+    import threading
+
+    def run():
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - retried (and reported) by the real import
+                return
+
+    threading.Thread(target=run, name="jaxcaustics-fit-imports", daemon=True).start()
+
+
 def _check_json_path(path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".json":
@@ -156,6 +176,8 @@ def main(args) -> int:
     with option("target"):
         resolution = args.resolution if args.resolution is not None else args.size
         target = load_target(args.target, resolution)  # validates the image before any fitting
+    if plot is not None:
+        _import_in_background(PLOT_MODULES)
     resolution = target.shape[0]
     size = args.size if args.size is not None else resolution
     if args.freeform:

@@ -324,7 +324,8 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
         sim, half = float(width), width * r // 2
     pad = width * r // 2 - half
     # correlations of the (2·half)² template with the R² target at every overlapping shift,
-    # by FFT of size L ≥ 2·half + R − 1; window offset u reads shift u − pad (zero if none)
+    # by FFT of size L ≥ 2·half + R − 1; window offset u reads shift u − pad (zero if none);
+    # the batched (F, 2, L, L) transforms use every core (`workers=-1`)
     size = sfft.next_fast_len(2 * half + r)
     shape = (size, size)
     windows = _mirror_index(pool, r, width)  # window offsets of each centre and its images
@@ -345,8 +346,9 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
         tm = np.asarray(_free_templates_jit(n, f * stride, stride, water, optics, r,
                                             jnp.asarray(rad, dtype), jnp.asarray(strength, dtype),
                                             sim), np.float32)  # (F, 2, 2·half, 2·half)
-        ft = sfft.rfft2(tm, s=shape)
-        energy = gather(sfft.irfft2(sfft.rfft2(tm * tm, s=shape) * f_ones, s=shape))
+        ft = sfft.rfft2(tm, s=shape, workers=-1)
+        energy = gather(sfft.irfft2(sfft.rfft2(tm * tm, s=shape, workers=-1) * f_ones, s=shape,
+                                         workers=-1))
         if pad:
             tm = np.pad(tm, ((0, 0), (0, 0), (pad, pad), (pad, pad)))  # (F, 2, W·R, W·R)
         temps.append((rad, ft, energy, tm))
@@ -357,7 +359,7 @@ def space_time_drops(target, n_drops: int, steps: int, n: int, *, water=None, op
         best = None
         for rad, ft, energy, tm in temps:
             # corr[u, v] = Σ_p T_W[u + p] · D[p], T_W the template padded to W pools
-            corr = gather(sfft.irfft2(ft * fd, s=shape))
+            corr = gather(sfft.irfft2(ft * fd, s=shape, workers=-1))
             score = np.where(mask & (corr > 0), corr**2 / np.maximum(energy, 1e-12), -np.inf)
             k = int(np.argmax(score))
             a, sg, i, j = np.unravel_index(k, score.shape)

@@ -52,11 +52,13 @@ def loss(image, target, *, brightness_independent: bool = True) -> jnp.ndarray:
 
 
 def ssim_psnr(image, target) -> tuple[float, float]:
-    """SSIM and PSNR (dB, capped at `PSNR_CAP`) of `image` against `target` (scikit-image).
+    """SSIM (scikit-image) and PSNR (dB, capped at `PSNR_CAP`) of `image` against `target`.
 
     The data range is the target's (at least 1e-6, so a constant target is well defined).
+    PSNR is `10·log10(range² / mse)`, scikit-image's formula, computed here: its
+    `peak_signal_noise_ratio` module imports `scipy.stats` (~0.5 s of a fit's run).
     """
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+    from skimage.metrics import structural_similarity  # lazily loads that submodule alone
 
     image, target = _same_shape(image, target)
     a, b = np.asarray(image, np.float64), np.asarray(target, np.float64)
@@ -66,7 +68,7 @@ def ssim_psnr(image, target) -> tuple[float, float]:
     win = min(7, a.shape[0] - (1 - a.shape[0] % 2))
     ssim = float(structural_similarity(b, a, data_range=data_range, win_size=max(win, 3)))
     mse = float(np.mean((a - b) ** 2))
-    psnr = PSNR_CAP if mse == 0 else float(peak_signal_noise_ratio(b, a, data_range=data_range))
+    psnr = PSNR_CAP if mse == 0 else float(10.0 * np.log10(data_range**2 / mse))
     return ssim, min(psnr, PSNR_CAP)
 
 

@@ -1,7 +1,9 @@
 """Fit summaries with matplotlib: fitted caustic | target | loss curve.
 
 matplotlib is imported only when a summary is drawn, through its object API (a `Figure` on
-the Agg canvas): no `pyplot`, no backend switch, no global configuration changed.
+the Agg canvas): no `pyplot`, no backend switch, no global configuration changed. The panels
+sit at fixed places on the fixed-size figure (no layout engine: constrained layout drew the
+figure's text several times over, half of the ~1 s a drawing took).
 """
 
 from __future__ import annotations
@@ -20,15 +22,20 @@ def summary_figure(image, target, history, stage_ends=(), *, stage_labels=(),
     image, target = np.asarray(image, np.float64), np.asarray(target, np.float64)
     history = np.asarray(history, np.float64)
     vmax = max(float(np.max(target)), 1e-6)
-    fig = Figure(figsize=(11, 3.6), layout="constrained")
-    ax_fit, ax_target, ax_loss = fig.subplots(1, 3)
+    fig = Figure(figsize=(11, 3.6))
+    # [left, bottom, width, height] in figure fractions: two square images (2.3 in), the
+    # colour bar beside them, the loss curve right (room for tick labels and stage names)
+    ax_fit = fig.add_axes((0.065, 0.14, 0.21, 0.7))
+    ax_target = fig.add_axes((0.345, 0.14, 0.21, 0.7))
+    ax_loss = fig.add_axes((0.72, 0.14, 0.265, 0.7))
+    ax_bar = fig.add_axes((0.575, 0.2, 0.011, 0.58))
     for ax, data, title in ((ax_fit, image, "fitted caustic"), (ax_target, target, "target")):
         shown = ax.imshow(data, cmap="gray", vmin=0.0, vmax=vmax, origin="upper",
                           extent=(-1, 1, 1, -1), interpolation="nearest")
         ax.set_title(title)
         ax.set_xlabel("x")
         ax.set_ylabel("z")
-    fig.colorbar(shown, ax=[ax_fit, ax_target], shrink=0.8, label="irradiance / flat water")
+    fig.colorbar(shown, cax=ax_bar, label="irradiance / flat water")
     it = np.arange(history.size)
     ok = np.isfinite(history) & (history > 0)
     ax_loss.plot(it[ok], history[ok], color="tab:red", lw=1.5, label="loss")
