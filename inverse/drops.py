@@ -69,7 +69,8 @@ class DropFit:
       `image` vs `target`; NaN for a flat target (no modulation: undefined), `None` in JSON.
     - `iterations`: solver steps, all stages (of the chosen start); `wall_time`: seconds.
     - `image`, `target`: `(R, R)` fitted caustic (clipped like the target where the target
-      was saturated) and the prepared target (mean 1).
+      was saturated; normalised to mean 1 with `brightness_independent`, as the loss compares
+      it) and the prepared target (mean 1).
     - `start_losses`: per start, the loss after the coarse stages (the best is kept), then
       that of the re-seeded best start where the re-seed lowered it (`inverse.reseed`).
     - `count_losses`: with `n_drops="auto"`, the coarse loss with `0, 1, 2, …` accepted
