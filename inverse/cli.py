@@ -16,12 +16,14 @@ FREEFORM_SIZE = 128  # --freeform's grid when --size is not given (drop fits tak
 
 
 PLOT_MODULES = ("matplotlib.figure", "matplotlib.backends.backend_agg", "matplotlib.colorbar")
-"""What drawing `--plot` imports (~0.4 s), imported in a background thread while the fit runs."""
+"""What drawing `--plot` imports (~0.4 s of Python), imported in a background thread while
+the fit's last stage runs."""
 
 
 def _import_in_background(modules) -> None:
-    """Import `modules` in a daemon thread (the fit's XLA work releases Python meanwhile); an
-    import that fails there is simply done again, and raises, where it is needed."""
+    """Import `modules` in a daemon thread; an import that fails there is simply done again,
+    and raises, where it is needed. Started while the main thread waits in XLA (a stage's
+    solve releases Python), so the two do not share the interpreter."""
     import importlib
     import threading
 
@@ -33,6 +35,21 @@ def _import_in_background(modules) -> None:
                 return
 
     threading.Thread(target=run, name="jaxcaustics-fit-imports", daemon=True).start()
+
+
+def _after_first_stage(action):
+    """A `fit_drops` callback that runs `action()` once, when the first stage has ended (the
+    next one's solve then runs in XLA); `None` for no action."""
+    if action is None:
+        return None
+    done = []
+
+    def callback(info):
+        if not done:
+            done.append(True)
+            action()
+
+    return callback
 
 
 def _check_json_path(path) -> Path:
@@ -67,9 +84,10 @@ def add_drop_arguments(f) -> None:
     f.set_defaults(fit_time=True)
 
 
-def run_drop_fit(args, target, resolution, size, say):
-    """Fit drops to the loaded `target` as the parsed arguments say; **returns** the fit
-    and the JSON summary to write."""
+def run_drop_fit(args, target, resolution, size, say, after_first_stage=None):
+    """Fit drops to the loaded `target` as the parsed arguments say (`after_first_stage()`,
+    if given, is called once the first stage has ended); **returns** the fit and the JSON
+    summary to write."""
     from inverse import SUCCESS_ERROR, fit_drops
 
     say(f"fit {args.target}: {args.drops} drops, {args.steps} steps, {size}² water, "
@@ -78,7 +96,8 @@ def run_drop_fit(args, target, resolution, size, say):
     threshold = SUCCESS_ERROR if args.success_error is None else args.success_error
     fit = fit_drops(target, args.drops, steps=args.steps, size=size, solver=args.solver,
                     starts=args.starts, seed=args.seed, fit_time=args.fit_time,
-                    success_error=threshold, progress=not args.quiet, verbose=not args.quiet)
+                    success_error=threshold, progress=not args.quiet, verbose=not args.quiet,
+                    callback=_after_first_stage(after_first_stage))
     data = fit.to_json()
     data.update({"target": str(args.target), "size": size, "resolution": resolution,
                  "steps": args.steps, "drops_requested": args.drops})
@@ -176,8 +195,6 @@ def main(args) -> int:
     with option("target"):
         resolution = args.resolution if args.resolution is not None else args.size
         target = load_target(args.target, resolution)  # validates the image before any fitting
-    if plot is not None:
-        _import_in_background(PLOT_MODULES)
     resolution = target.shape[0]
     size = args.size if args.size is not None else resolution
     if args.freeform:
@@ -193,6 +210,7 @@ def main(args) -> int:
             bar.update(info["done"] - bar.n)
             bar.set_postfix(stage=info["stage"], loss=f"{info['loss']:.3e}", refresh=False)
 
+        _import_in_background(PLOT_MODULES)  # the freeform fit is one long XLA loop
         try:
             fit = fit_heightfield(target, iterations=args.iterations, method=args.method,
                                   supersample=args.supersample, height_bound=args.height_bound,
@@ -212,7 +230,8 @@ def main(args) -> int:
               f"{fit.max_slope:.3g}) and {caustic}; SSIM {fit.ssim:.3f}, PSNR {fit.psnr:.2f} dB, "
               f"{fit.iterations} iterations in {fit.wall_time:.1f} s (incl. compile)")
     else:
-        fit, data, message = run_drop_fit(args, target, resolution, size, say)
+        warm = (lambda: _import_in_background(PLOT_MODULES)) if plot is not None else None
+        fit, data, message = run_drop_fit(args, target, resolution, size, say, warm)
         with option("--out"):
             write_json(out, data)
         image = fit.image
