@@ -268,3 +268,52 @@ def test_cli_round_trip_on_a_small_pool(pool_png, tmp_path):
     img = jc.read_image(plot)
     assert img.ndim == 3 and img.shape[2] in (3, 4)
     assert img.shape[1] > 2 * img.shape[0]  # three panels side by side
+
+
+
+def _stage_jvps(z, dz, args, config):
+    """`(residual, JVP along dz)` of the stage residual, dense Jacobian first, then JAX's own
+    (jitted: op by op the model would compile each operation apart)."""
+    import jax
+
+    from inverse._stages import _dense_jacobian_residual, _stage_residual
+
+    return [jax.jvp(f, (z,), (dz,)) for f in
+            (lambda y: _dense_jacobian_residual(y, args, config=config),
+             lambda y: _stage_residual(y, args, config))]
+
+
+def test_stage_solve_jacobian_and_image_agree_with_the_plain_residual():
+    """The stage residual's JVP (the whole Jacobian by forward mode, then applied) equals
+    JAX's own JVP of the plain residual, and the stage solve's image, read back from the
+    solver's residual, is the model's own image at the solution (its reverse mode, BFGS's,
+    is `test_inverse`'s one-drop BFGS fit)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from inverse._stages import Stages, _stage_residual, stage_image
+    from inverse.losses import normalise
+    from inverse.params import host_unconstrain
+
+    n, steps = 16, 6
+    target = inv.synthetic_target(jc.Drops([[0.1, -0.2]], 0.3, 0.03, [1]), n, steps)
+    bounds = inv.Bounds()
+    run = Stages(target / target.mean(), ((n, 0.0, 1),), n, steps, jc.WaterParams(),
+                 inv.Optics(), bounds, np.inf, "levenberg-marquardt", 1e-4, 1e-6, True, 4,
+                 jnp.float64)
+    z = host_unconstrain(np.array([[[0.14, -0.15, 0.27, 0.026, 1.6]]]), bounds, steps)[0]
+    mask = np.ones(1)
+    _, _, tgt, blur_m, water, optics, bnds, level, _, _, config = run._args(0, z, mask)
+    args = (tgt, blur_m, water, optics, bnds, level, jnp.ones(1))
+    dz = jnp.asarray(np.random.default_rng(0).normal(size=z.shape))
+    dense, plain = eqx.filter_jit(_stage_jvps)(jnp.asarray(z), dz, args, config)
+    assert float(jnp.max(jnp.abs(plain[1]))) > 1e-3  # the check sees a real derivative
+    for a, b in zip(dense, plain):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    out = run(0, z, mask)
+    assert out["steps"] == 4 and out["loss"] < 0.5 * run.flat_loss(0)
+    zf = jnp.asarray(out["z"])
+    img = eqx.filter_jit(stage_image)(zf, jnp.ones(1), blur_m, water, optics, bnds, level, config)
+    np.testing.assert_allclose(out["image"], normalise(img), atol=1e-9)
+    r = eqx.filter_jit(_stage_residual)(zf, args, config)
+    assert out["loss"] == pytest.approx(float(jnp.sum(r * r)), rel=1e-9)
