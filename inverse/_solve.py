@@ -68,7 +68,7 @@ def jacobi_scale(residual, y0, args):
 
 
 def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol: float = 1e-3,
-          floor=0.0, f_struct=None, scale: bool = False):
+          floor=0.0, f_struct=None, *, scale: bool = False, return_residual: bool = False):
     """Minimise `sum(residual(y, args)²)` from `y0`.
 
     With `stall = s > 0` the solve also ends, as converged, once the loss has fallen by less
@@ -86,13 +86,15 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
     **Returns:** `(y, status, steps, history)`: the solution; `status` an int32 (0 successful,
     1 max steps reached, 2 non-finite, 3 other failure); the number of steps; the loss
     `sum(residual²)` before the first and after every step, `(max_steps + 1,)`, NaN-padded
-    (all NaN when no step ran).
+    (all NaN when no step ran). With `return_residual`, also the residual at `y` (read from
+    the solver's state where it keeps the accepted one, as the history is, so a caller needs
+    no further evaluation of `residual`; evaluated again otherwise).
     """
     if scale and not is_minimiser(solver):
         d = jacobi_scale(residual, y0, args)
-        y, status, k, history = solve(solver, lambda u, a: residual(u / d, a), y0 * d, args,
-                                      max_steps, stall, stall_rtol, floor, f_struct)
-        return y / d, status, k, history
+        out = solve(solver, lambda u, a: residual(u / d, a), y0 * d, args, max_steps, stall,
+                    stall_rtol, floor, f_struct, return_residual=return_residual)
+        return (out[0] / d,) + tuple(out[1:])
     if is_minimiser(solver):
 
         def fn(y, a):
@@ -152,7 +154,10 @@ def solve(solver, residual, y0, args, max_steps: int, stall: int = 0, stall_rtol
         jnp.where(term, 0, 1),
         jnp.where(result == optx.RESULTS.nonfinite, 2, 3),
     ).astype(jnp.int32)
-    return y, status, k, history
+    if not return_residual:
+        return y, status, k, history
+    r = st.f_info.residual if from_state else residual(y, args)
+    return y, status, k, history, r
 
 
 STATUS = ("successful", "max_steps_reached", "nonfinite", "failed")
