@@ -128,7 +128,9 @@ def add_simulate(sub) -> None:
     s.add_argument("--attenuation", type=real(0.0, 1.0), default=0.995, help="λ in [0, 1], default 0.995")
     s.add_argument("--boundary", choices=("reflect", "periodic"), default="reflect")
     s.add_argument("--out", default="heights.png", help="heightfield image (.png/.exr)")
-    s.add_argument("--caustics", default=None, help="also write the floor caustic map here")
+    s.add_argument("--caustics", default=None,
+                   help="also write the floor caustic map here (through the heights' cubic "
+                        "refinement up to 128² water, as the drop fits model it)")
     s.add_argument("--resolution", type=integer(1, MAX_SIZE), default=None,
                    help="caustic map R (default N)")
     s.add_argument("--depth", type=real(0.0, lo_open=True), default=1.0, help="pool depth > 0, default 1")
