@@ -11,6 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -29,7 +30,9 @@ def make_solver(solver, rtol: float, atol: float):
     if solver == "levenberg-marquardt":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     if solver == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol)
+        # SVD: a drop fit's Jacobian can be rank deficient (a fall time at its bound has a
+        # zero column), where QR's solve fails; 6 of 20 easy `bench inverse` targets did
+        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.SVD())
     if solver == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     raise ValueError(f"solver must be one of {SOLVERS} or an optimistix solver, got {solver!r}")

@@ -1,4 +1,5 @@
-"""`inverse._solve.solve(scale=True)`: the Jacobi-scaled least-squares solve of the drop fits.
+"""`inverse._solve`: the Jacobi-scaled least-squares solve of the drop fits (`scale=True`), and
+Gauss-Newton on a rank-deficient Jacobian.
 
 Marquardt's scaling makes the solve invariant to a diagonal reparameterisation `y → D·y`: the
 iterates of the two problems are the same points. Zero Jacobian columns (a drop masked out)
@@ -55,3 +56,14 @@ def test_jacobi_scale_floors_zero_columns():
         assert int(status) == 0
         np.testing.assert_allclose(np.asarray(y[:2]), np.asarray(TRUE[:2]), rtol=1e-7)
         assert float(y[2]) == 7.0
+
+
+def test_gauss_newton_solves_a_rank_deficient_fit():
+    # a parameter with no effect (a drop's fall time at its bound) is a zero Jacobian column:
+    # QR's solve fails there; Gauss-Newton's SVD takes the least-norm step
+    with jax.enable_x64(True):
+        masked = lambda y, a: _residual(y.at[2].set(0.4), a)  # noqa: E731
+        y, status, _, _ = solve(make_solver("gauss-newton", 1e-10, 1e-12), masked,
+                                jnp.array([1.0, 0.5, 7.0]), jnp.ones(3), 40)
+        assert int(status) == 0
+        np.testing.assert_allclose(np.asarray(y[:2]), np.asarray(TRUE[:2]), rtol=1e-7)
