@@ -59,7 +59,8 @@ def stage_theta(z, mask, bounds, config: StageConfig):
 def stage_image(z, mask, blur_m, water, optics, bounds, level, config: StageConfig):
     """The stage's model caustic `(R_k, R_k)`: rendered, saturated like the target, blurred."""
     theta = stage_theta(z, mask, bounds, config)
-    img = render_drops(theta, config.n, config.steps, water, optics, config.resolution, config.refine)
+    img = render_drops(theta, config.n, config.steps, water, optics, config.resolution,
+                       config.refine)
     return blur(saturate(img, level), blur_m)
 
 
@@ -104,7 +105,7 @@ def _dense_jacobian_residual(z, args, *, config: StageConfig):
     (each Levenberg–Marquardt step's QR) is a matrix product instead of `M·K` replays of the
     linearised model. Same steps and losses; the round trip's stage programs compile in
     5.6 instead of 7.2–7.6 s (XLA, CPU seconds) and trace in 2.0 instead of 2.4 s. Reverse
-    mode (BFGS) transposes the product."""
+    mode (BFGS) transposes the product; tangents of `args` take JAX's own JVP."""
     return _stage_residual(z, args, config)
 
 
@@ -113,7 +114,9 @@ def _dense_jacobian_residual_jvp(primals, tangents, *, config: StageConfig):
     z, args = primals
     tz, t_args = tangents
     if any(t is not None for t in jax.tree_util.tree_leaves(t_args, is_leaf=lambda t: t is None)):
-        raise NotImplementedError("the stage residual differentiates with respect to z only")
+        # tangents of the data too (the target, the optics...; not the fits' own path):
+        # JAX's JVP of the plain residual, `None` tangents being zeros
+        return eqx.filter_jvp(lambda z, a: _stage_residual(z, a, config), (z, args), (tz, t_args))
 
     def both(z):
         r = _stage_residual(z, args, config)

@@ -162,17 +162,25 @@ def test_unreachable_target_is_not_successful():
     assert fit.to_json()["result"] == fit.result
 
 
+TWO_DROPS = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0]])
+"""`(x, z, radius, strength, fall step)` rows of the re-seed and re-detection tests' pool."""
+
+
+def _pool_from(true, start, n=48, steps=30):
+    """The 48² target of the drops `true` after 30 updates, and `fit_drops` options that
+    start from `start` (one start, one full-resolution stage: the tests share programs)."""
+    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
+    return _pool_target(drops, n, steps), dict(steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+
+
 def test_reseed_flips_a_drop_out_of_the_wrong_sign_minimum():
     # the hard pools' failure in small: a drop started as a dent a few updates late (the
     # bump's look-alike) stays a dent; the re-seed flips it (one batched forward pass over
     # flipped/rescaled candidates) and the solve from there recovers it
-    n, steps = 48, 30
-    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0]])
-    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
-    target = inv.synthetic_target(drops, n, steps)
+    true = TWO_DROPS
     start = true.copy()
     start[1, 3], start[1, 4] = -0.02, 14.0
-    opts = dict(steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    target, opts = _pool_from(true, start)
     stuck = inv.fit_drops(target, 2, reseed=False, **opts)
     assert stuck.result == "not_matched" and stuck.theta[1, 3] < 0, stuck.theta
     fit = inv.fit_drops(target, 2, **opts)  # same programs, and the candidates' one
@@ -188,13 +196,10 @@ def test_redetect_replaces_a_missed_drop_from_the_residual():
     # fades there (the solve cannot move it across the pool); the matched filter on the
     # residual target − fit finds the missed drop, and the solve from the replacement recovers
     # it (the re-seed test's shapes: its compiled programs serve this one)
-    n, steps = 48, 30
-    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0]])
-    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
-    target = inv.synthetic_target(drops, n, steps)
+    true = TWO_DROPS
     start = true.copy()
     start[1, :2] = (-0.45, -0.55)
-    opts = dict(steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    target, opts = _pool_from(true, start)
     stuck = inv.fit_drops(target, 2, reseed=False, **opts)
     assert stuck.result == "not_matched", (stuck.result, stuck.caustic_error)
     assert np.linalg.norm(stuck.theta[1, :2] - true[1, :2]) > 0.3, stuck.theta
@@ -209,14 +214,11 @@ def test_redetect_replaces_a_missed_drop_from_the_residual():
 def test_redetect_rounds_find_two_missed_drops():
     # two of three drops started far from where they should be: one re-detection round finds
     # one (the loss about halves), the next round the other (REDETECT_ROUNDS)
-    n, steps = 48, 30
-    true = np.array([[-0.3, 0.2, 0.12, 0.03, 4.0], [0.35, -0.25, 0.1, 0.025, 10.0],
-                     [0.3, 0.45, 0.11, -0.028, 6.0]])
-    drops = jc.Drops(true[:, :2], true[:, 2], true[:, 3], true[:, 4].astype(np.int32))
-    target = inv.synthetic_target(drops, n, steps)
+    true = np.vstack([TWO_DROPS, [0.3, 0.45, 0.11, -0.028, 6.0]])
     start = true.copy()
     start[1, :2], start[2, :2] = (-0.45, -0.55), (-0.6, 0.6)
-    fit = inv.fit_drops(target, 3, steps=steps, init=start, starts=1, schedule=((n, 0.0),))
+    target, opts = _pool_from(true, start)
+    fit = inv.fit_drops(target, 3, **opts)
     assert fit.successful, (fit.result, fit.caustic_error)
     got = _matched(true, fit.theta)
     np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.02)
@@ -300,6 +302,16 @@ def _stage_jvps(z, dz, args, config):
              lambda y: _stage_residual(y, args, config))]
 
 
+def _target_jvp(z, dt, args, config):
+    """`(residual, JVP along dt)` of the stage residual with respect to its target."""
+    import jax
+
+    from inverse._stages import _dense_jacobian_residual
+
+    return jax.jvp(lambda t: _dense_jacobian_residual(z, (t,) + args[1:], config=config),
+                   (args[0],), (dt,))
+
+
 def test_stage_solve_jacobian_and_image_agree_with_the_plain_residual():
     """The stage residual's JVP (the whole Jacobian by forward mode, then applied) equals
     JAX's own JVP of the plain residual, and the stage solve's image, read back from the
@@ -327,6 +339,13 @@ def test_stage_solve_jacobian_and_image_agree_with_the_plain_residual():
     assert float(jnp.max(jnp.abs(plain[1]))) > 1e-3  # the check sees a real derivative
     for a, b in zip(dense, plain):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    # a tangent of the target (not z): against central differences
+    dt = jnp.asarray(np.random.default_rng(1).normal(size=tgt.shape))
+    _, along = eqx.filter_jit(_target_jvp)(jnp.asarray(z), dt, args, config)
+    fd = [eqx.filter_jit(_stage_residual)(jnp.asarray(z), (tgt + e * dt,) + args[1:], config)
+          for e in (1e-6, -1e-6)]
+    assert float(jnp.max(jnp.abs(along))) > 1e-3
+    np.testing.assert_allclose(along, (fd[0] - fd[1]) / 2e-6, rtol=1e-6, atol=1e-9)
     out = run(0, z, mask)
     assert out["steps"] == 4 and out["loss"] < 0.5 * run.flat_loss(0)
     zf = jnp.asarray(out["z"])
