@@ -117,8 +117,9 @@ def _pareto(points):
 
 
 def _orders(rows, ns, rs):
-    """Error orders with N at fixed R between successive N (default samples), from the
-    denoised per-surface errors: over `SMOOTH` and over the whole suite."""
+    """Error orders with N at fixed R between successive N, per method and refinement (the
+    default samples; `refine=2` rows too), from the denoised per-surface errors: over `SMOOTH`
+    and over the whole suite."""
 
     def denoised(row, names):
         per = row["per_surface"]
@@ -126,15 +127,17 @@ def _orders(rows, ns, rs):
                               for k in names if k in per]))
 
     out = []
-    for method in sorted({r["method"] for r in rows}):
+    for method, refine in sorted({(r["method"], r.get("refine", 1)) for r in rows}):
         for r in rs:
-            by_n = {row["n"]: row for row in rows if row["method"] == method and row["r"] == r and row["default"]}
+            by_n = {row["n"]: row for row in rows if row["method"] == method and row["r"] == r
+                    and row.get("refine", 1) == refine and (row["default"] or refine > 1)}
             for n1, n2 in zip(ns, ns[1:]):
                 if n1 not in by_n or n2 not in by_n:
                     continue
                 a, b = by_n[n1], by_n[n2]
                 order = lambda names: float(np.log(denoised(a, names) / max(denoised(b, names), 1e-12)) / np.log(n2 / n1))  # noqa: E731
-                out.append(dict(method=method, r=r, n=[n1, n2], smooth=order(SMOOTH), suite=order(list(a["per_surface"]))))
+                out.append(dict(method=method, refine=refine, r=r, n=[n1, n2], smooth=order(SMOOTH),
+                                suite=order(list(a["per_surface"]))))
     return out
 
 
@@ -310,9 +313,10 @@ def main(args) -> int:
         row["front_time_ratio"] = min(faster) / row["time_s"] if faster else 1.0
         row["front_error_ratio"] = min(better) / row["caustic_error"] if better else 1.0
     orders = _orders(rows, ns, rs)
-    print("\nError order with N at fixed R (denoised caustic error, default samples):")
+    print("\nError order with N at fixed R (denoised caustic error, default samples; refine=2 too):")
     for o in orders:
-        print(f"  {o['method']:>9} R={o['r']:5d} N {o['n'][0]:4d}→{o['n'][1]:4d}: smooth {o['smooth']:5.2f}"
+        print(f"  {o['method']:>9} refine={o['refine']} R={o['r']:5d} N {o['n'][0]:4d}→{o['n'][1]:4d}: "
+              f"smooth {o['smooth']:5.2f}"
               f"  suite {o['suite']:5.2f}")
     print("\nPareto front (time, caustic error):")
     for i in front:
