@@ -128,9 +128,11 @@ def check_lit_surface(height, depth, light_dir) -> None:
     if horizontal == 0:
         return
     _, gx, gz = (np.asarray(a) for a in corner_slopes(h))
-    towards_sun = np.max(-(l[0] * gx + l[2] * gz)) / horizontal
-    elevation = -l[1] / horizontal
-    if towards_sun >= elevation:
+    # Slope towards the sun against the sun's elevation, both times `horizontal` (no overflow
+    # for a nearly vertical sun).
+    rise = np.max(-(l[0] * gx + l[2] * gz))
+    if rise >= -l[1]:
+        towards_sun, elevation = rise / horizontal, -l[1] / horizontal
         raise ValueError(
             f"light_dir {tuple(np.round(l, 6))} is too low for these waves: the sun's elevation "
             f"is {np.degrees(np.arctan(elevation)):.3g}° but the water slopes up to "

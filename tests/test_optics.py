@@ -2,6 +2,8 @@
 limits that the caustic maps refuse: indices below 1, troughs below the floor, overflowing
 heights, suns low enough for the waves to shadow themselves."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,6 +122,11 @@ def test_self_shadowing_test_is_exact_on_the_mesh():
     with pytest.raises(ValueError, match="shadows"):
         surface.check_lit_surface(h, 1.0, np.array([-1.0, -m, 0.0]))
     surface.check_lit_surface(h, 1.0, np.array([-1.0, -m * (1 + 1e-9), 0.0]))
+    # A sun a subnormal hair off vertical is high above every wave: accepted, with no overflow
+    # of its elevation slope (a RuntimeWarning made an error here).
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        surface.check_lit_surface(h, 1.0, np.array([5e-324, -1.0, 0.0]))
 
 
 # --- transformations and types ---------------------------------------------------------------
