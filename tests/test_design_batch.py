@@ -28,7 +28,8 @@ BATCHES = textwrap.dedent(
     targets = [inv.logo_target(16), 0.5 + rng.uniform(size=(16, 16)),
                inv.logo_target(16, background=0.6)]
     opts = dict(iterations=20, sizes=(16,))
-    lm_opts = dict(iterations=(3, 20), sizes=(8, 16), coarse_solver="lm")  # stage 2 as `opts`
+    # stage 2 as `opts`, on the same 3 targets: its batched program is `sharded`'s
+    lm_opts = dict(iterations=(3, 20), sizes=(8, 16), coarse_solver="lm")
 
     def pool(theta):
         return np.asarray(inv.render_drops(np.asarray(theta), 16, 4, None, inv.Optics(), 16))
@@ -38,7 +39,7 @@ BATCHES = textwrap.dedent(
                     0.5 + rng.uniform(size=(16, 16))]
     dopts = dict(steps=4, starts=2, max_steps=5, reseed=False)  # re-seeding: test_inverse_drops
     sharded = inv.fit_heightfield_batch(targets, **opts)
-    lm = inv.fit_heightfield_batch(targets[:2], **lm_opts)
+    lm = inv.fit_heightfield_batch(targets, **lm_opts)
     dsharded = inv.fit_drops_batch(drop_targets, 1, **dopts)
     report = {"devices": sharded.devices, "shards": sharded.shards, "drop_shards": dsharded.shards,
               "height": [f.height.tolist() for f in sharded.fits],
@@ -55,7 +56,7 @@ TWO_DEVICES = "import jax\njax.config.update('jax_enable_x64', True)\n" + BATCHE
     assert len(jax.devices()) == 2, jax.devices()
     single = inv.fit_heightfield_batch(targets, devices=jax.devices()[:1], **opts)
     alone = [inv.fit_heightfield(t, **opts) for t in targets]
-    lm_alone = [inv.fit_heightfield(t, **lm_opts) for t in targets[:2]]
+    lm_alone = [inv.fit_heightfield(t, **lm_opts) for t in targets]
     dalone = [inv.fit_drops(t, 1, **dopts) for t in drop_targets]
 
     def most(pairs):
@@ -177,7 +178,7 @@ def test_batches_across_two_processes(two_devices):
         # every process has every fit (padding dropped), equal to the one-process sharded run
         # (itself equal to the fits one by one); a row solved for the wrong target, or
         # missing from the gather, would differ by ~1e-1
-        assert [len(o[k]) for k in ("height", "lm_height", "theta")] == [3, 2, 3]
+        assert [len(o[k]) for k in ("height", "lm_height", "theta")] == [3, 3, 3]
         assert _most(o["height"], ref["height"]) <= 1e-9 * ref["scale"]
         assert _most(o["lm_height"], ref["lm_height"]) <= 1e-9 * ref["scale"]
         assert _most(o["theta"], ref["theta"]) <= 1e-9
