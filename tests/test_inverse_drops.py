@@ -212,13 +212,15 @@ def test_redetect_replaces_a_missed_drop_from_the_residual():
 
 
 def test_redetect_rounds_find_two_missed_drops():
-    # two of three drops started far from where they should be: one re-detection round finds
-    # one (the loss about halves), the next round the other (REDETECT_ROUNDS)
-    true = np.vstack([TWO_DROPS, [0.3, 0.45, 0.11, -0.028, 6.0]])
+    # both drops started far from where they should be: one re-detection round finds one
+    # (the loss about halves, 3.8e-2 → 1.8e-2), the next round the other (REDETECT_ROUNDS;
+    # a round replaces one drop, so recovering both takes two); the re-seed test's pool and
+    # shapes: its compiled programs serve this one
+    true = TWO_DROPS
     start = true.copy()
-    start[1, :2], start[2, :2] = (-0.45, -0.55), (-0.6, 0.6)
+    start[0, :2], start[1, :2] = (-0.6, 0.6), (-0.45, -0.55)
     target, opts = _pool_from(true, start)
-    fit = inv.fit_drops(target, 3, **opts)
+    fit = inv.fit_drops(target, 2, **opts)
     assert fit.successful, (fit.result, fit.caustic_error)
     got = _matched(true, fit.theta)
     np.testing.assert_array_less(np.linalg.norm(got[:, :2] - true[:, :2], axis=1), 0.02)
