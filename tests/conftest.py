@@ -13,7 +13,11 @@ profile of the suite that a loaded machine distorts less than `--durations`.
 The suite is compile-bound, so XLA's CPU backend compiles with LLVM's optimisation level 0
 (`--xla_backend_optimization_level=0`; an `XLA_FLAGS` that names the option wins): it cut the
 CPU time of the caustics-refine and water-adjoint files from 198 to 152 s with the same
-results. Benchmarks and the command line keep XLA's default.
+results. Fusions are emitted by XLA's classic elemental IR emitter
+(`--xla_cpu_use_fusion_emitters=false`; again an `XLA_FLAGS` naming it wins): the MLIR fusion
+emitters, jaxlib 0.10's default, compiled the frame renderer's gather-heavy passes in about
+3× the CPU time (a test_frame renderer's first two frames 27.7 → 9.9 CPU-s; the pictures
+equal to 1e-14 in float64). Benchmarks and the command line keep XLA's defaults.
 """
 
 import fcntl
@@ -21,8 +25,9 @@ import json
 import os
 import time
 
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import jax  # noqa: E402  (after XLA_FLAGS: the backend reads it when it starts)
 import pytest  # noqa: E402
