@@ -31,6 +31,7 @@ matrix products: both modes of differentiation, as the `"box"` method has).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -38,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import grid
-from ._kernels import cell_area, cell_corners, cell_mean, materialized
+from ._kernels import cell_area, cell_corners, cell_mean, linear_call, materialized
 from ._refine import refine as refine_heights
 from ._splat import splat_cells
 from .footprint import box_splat
@@ -99,19 +100,30 @@ def _refract_corners(height, depth, ior, light, fresnel: bool):
     (`surface`), refraction and Fresnel weight (`optics.transmit`), the floor hit
     (`scene.intersect.horizontal_plane`).
     """
-    n = height.shape[-1]
-    coords = -1.0 + jnp.arange(n + 1, dtype=height.dtype) * grid.spacing(n)
+    return _refract_slopes(*corner_slopes(height), depth, ior, light, fresnel)
+
+
+def _refract_slopes(h, gx, gz, depth, ior, light, fresnel: bool):
+    """`_refract_corners` from the corner heights and slopes `(h, gx, gz)`, `(N+1, N+1)` each
+    (`surface.corner_slopes`): elementwise per corner."""
+    n = h.shape[-1] - 1
+    coords = -1.0 + jnp.arange(n + 1, dtype=h.dtype) * grid.spacing(n)
     z, x = coords[:, None], coords[None, :]
-    h, gx, gz = corner_slopes(height)
     l = (light[0], light[1], light[2])
     t, trans = transmit(l, normal_components(gx, gz), ior, fresnel=fresnel, light_dir=light)
     s, hits = horizontal_plane((x, h, z), t, -depth)
     floor_x = x + s * t[0]
     floor_z = z + s * t[2]
-    # Where the ray through the corner crossed y = 0 (the beam's entry plane).
-    entry_x = x - h / l[1] * l[0]
-    entry_z = z - h / l[1] * l[2]
-    return (floor_x, floor_z), (entry_x, entry_z), trans, hits
+    return (floor_x, floor_z), _entry_points(h, light), trans, hits
+
+
+def _entry_points(h, light):
+    """Where the ray through each corner (heights `h`, `(N+1, N+1)`) crossed y = 0 (the
+    beam's entry plane): `(x, z)`, world units."""
+    n = h.shape[-1] - 1
+    coords = -1.0 + jnp.arange(n + 1, dtype=h.dtype) * grid.spacing(n)
+    z, x = coords[:, None], coords[None, :]
+    return x - h / light[1] * light[0], z - h / light[1] * light[2]
 
 
 def _subdivide(corner_values, samples: int):
@@ -128,13 +140,79 @@ def _subdivide(corner_values, samples: int):
 
 def _corner_fields(height, depth, ior, light, resolution: int, fresnel: bool):
     """Per corner: floor hits in pixel units, transmittance, landing weight; per cell: entry area."""
-    (fx, fz), (ex, ez), trans, hits = _refract_corners(height, depth, ior, light, fresnel)
+    *rays, ex, ez = _corner_rays(*corner_slopes(height), depth, ior, light, resolution, fresnel)
+    return (*rays, _entry_area(ex, ez, resolution))
+
+
+def _corner_rays(h, gx, gz, depth, ior, light, resolution: int, fresnel: bool):
+    """Per corner, from its height and slopes: floor hits in pixel units, transmittance,
+    landing weight, entry point (world units). Elementwise."""
+    (fx, fz), (ex, ez), trans, hits = _refract_slopes(h, gx, gz, depth, ior, light, fresnel)
     pixel = grid.spacing(resolution)
     px = (fx + 1.0) / pixel - 0.5
     pz = (fz + 1.0) / pixel - 0.5
-    # Beam cross-section of each cell in pixel areas; back-facing (self-shadowed) cells: none.
-    entry = jnp.maximum(cell_area(ex, ez), 0.0) / (pixel * pixel)
-    return px, pz, trans, jnp.where(hits, trans, 0.0), entry
+    return px, pz, trans, jnp.where(hits, trans, 0.0), ex, ez
+
+
+def _entry_area(ex, ez, resolution: int):
+    """Beam cross-section of each cell in pixel areas; back-facing (self-shadowed) cells: none."""
+    pixel = grid.spacing(resolution)
+    return jnp.maximum(cell_area(ex, ez), 0.0) / (pixel * pixel)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6))
+def _fields(height, depth, ior, light, valid, resolution: int, fresnel: bool):
+    """`_corner_fields`, materialised (`valid` as for `_kernels.materialized`).
+
+    Differentiated stage by stage (`_fields_cotangent`): JAX's own transpose of the whole
+    stores ~45 corner arrays and XLA recomputes elementwise chains in every stencil
+    neighbour; forward mode is JAX's JVP of `_corner_fields`."""
+    fields = functools.partial(_corner_fields, resolution=resolution, fresnel=fresnel)
+    return materialized(fields, valid, height, depth, ior, light)
+
+
+@_fields.defjvp
+def _fields_jvp(resolution, fresnel, primals, tangents):
+    height, depth, ior, light, valid = primals
+    fields = functools.partial(_corner_fields, resolution=resolution, fresnel=fresnel)
+    out = materialized(fields, valid, height, depth, ior, light)
+    t_out = linear_call(_fields_tangent, _fields_cotangent, (resolution, fresnel), primals, tangents[:4])
+    return out, t_out
+
+
+def _fields_tangent(statics, residuals, tangents):
+    resolution, fresnel = statics
+    *args, valid = residuals
+    fields = functools.partial(_corner_fields, resolution=resolution, fresnel=fresnel)
+    return materialized(lambda a, t: jax.jvp(fields, a, t)[1], valid, tuple(args), tuple(tangents))
+
+
+def _fields_cotangent(statics, residuals, cts):
+    """The transpose of `_fields_tangent`: `(d height, d depth, d ior, d light)` from the
+    cotangents of `(px, pz, trans, landing, entry)`. Three materialised stages: the corner
+    slopes; the entry area's pullback to the entry points (recomputed from the heights); the
+    pullback of the elementwise per-corner refraction (recomputed inside, fused); then the
+    slopes' stencil transposed on materialised arrays."""
+    resolution, fresnel = statics
+    height, depth, ior, light, valid = residuals
+    ct_px, ct_pz, ct_trans, ct_landing, ct_entry = cts
+    slopes = materialized(corner_slopes, valid, height)
+
+    def entry_ct(h, light, ct):
+        ex, ez = _entry_points(h, light)
+        return jax.vjp(lambda ex, ez: _entry_area(ex, ez, resolution), ex, ez)[1](ct)
+
+    ct_ex, ct_ez = materialized(entry_ct, valid, slopes[0], light, ct_entry)
+
+    def rays_ct(slopes, depth, ior, light, ct):
+        rays = lambda s, d, i, l: _corner_rays(*s, d, i, l, resolution, fresnel)  # noqa: E731
+        return jax.vjp(rays, slopes, depth, ior, light)[1](ct)
+
+    ct_slopes, ct_depth, ct_ior, ct_light = materialized(
+        rays_ct, valid, slopes, depth, ior, light, (ct_px, ct_pz, ct_trans, ct_landing, ct_ex, ct_ez)
+    )
+    ct_height = jax.vjp(corner_slopes, height)[1](ct_slopes)[0]
+    return ct_height, ct_depth, ct_ior, ct_light
 
 
 def _triangle_fields(height, depth, ior, light, resolution: int, fresnel: bool):
@@ -177,8 +255,7 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     if method == "triangles":
         image, transmitted = _triangle_map(height, depth, ior, light, valid, resolution, samples, fresnel)
         return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
-    fields = lambda h, d, i, l: _corner_fields(h, d, i, l, resolution, fresnel)  # noqa: E731
-    px, pz, trans, landing, entry = materialized(fields, valid, height, depth, ior, light)
+    px, pz, trans, landing, entry = _fields(height, depth, ior, light, valid, resolution, fresnel)
     if method == "box":
         flux = jnp.repeat(jnp.repeat(entry * cell_mean(landing), samples, 0), samples, 1)
         taps = -(-resolution // (height.shape[-1] * samples)) + 2

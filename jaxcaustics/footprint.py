@@ -38,7 +38,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._kernels import cell_corners, materialized, scatter_add, scatter_add_windows
+from ._kernels import (
+    cell_corners,
+    cell_corners_transpose,
+    linear_call,
+    materialized,
+    scatter_add,
+    scatter_add_windows,
+)
 
 MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
@@ -245,8 +252,8 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     px, pz, flux, valid = primals
     dpx, dpz, dflux, _ = tangents
     r = resolution
-    dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
     if taps > UNROLL_TAPS:
+        dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
         (i0, az, j0, ax), (cz, rz, cx, rx) = materialized(
             lambda x, z: _box_slopes(x, z, taps, r), valid, px, pz
         )
@@ -256,22 +263,75 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     # (The flux passes through the conditional too: materialised, not recomputed per tap.)
     az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, r), f), valid, px, pz, flux)
     image = _unrolled(az, ax, flux, r, taps)
+    # Forward mode runs `_splat_tangent`; reverse mode its closed-form transpose.
+    dimage = linear_call(_splat_tangent, _splat_cotangent, (r, taps), (az, ax, flux, valid), (dpx, dpz, dflux))
+    return image, dimage
+
+
+def _splat_tangent(statics, residuals, tangents):
+    """The tangent of the unrolled splat, `(R, R)`: `d(flux·az[di]·ax[dj])` scatter-added at
+    every window pixel, from the materialised axes `(az, ax, flux, valid)` and the tangents
+    `(dpx, dpz, dflux)`."""
+    r, taps = statics
+    az, ax, flux, _ = residuals
+    dpx, dpz, dflux = tangents
+    dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
     rows, cols = [], []
     for k in range(taps):
         w, sc, sw = _pixel(az, k, r, slopes=True)
         rows.append((w, sc * dcz + sw * drz))
         w, sc, sw = _pixel(ax, k, r, slopes=True)
         cols.append((w, sc * dcx + sw * drx))
-    # The tangent keeps one flat scatter-add per window pixel: its transpose (reverse mode)
-    # is then flat gathers and elementwise products; a window scatter's transpose, a window
-    # gather reduced over the window, measured 2× slower (256² and 512² → 1536²).
+    # The tangent keeps one flat scatter-add per window pixel (a window scatter's transpose, a
+    # window gather reduced over the window, measured 2× slower before `_splat_cotangent`).
     dimage = jnp.zeros((r * r,), flux.dtype)
     for di, (wz, dwz) in enumerate(rows):
         fz = flux * wz
         dfz = dflux * wz + flux * dwz  # d(flux · az[di])
         for dj, (wx, dwx) in enumerate(cols):
             dimage = scatter_add(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
-    return image, dimage.reshape(r, r)
+    return dimage.reshape(r, r)
+
+
+def _moments(az, ax, flux, g, r: int, taps: int):
+    """Per cell, the cotangents of the flux and (as the corner weights of `_rect_tangents`'
+    transpose) of the rectangle's centre and raw width along each axis, from the cotangent
+    map `g` gathered once per window pixel: with `G[i, j]` the window's cotangents,
+    `Σ_ij G·wz[i]·wx[j]` for the flux and `flux · Σ_ij G·s[i]·wx[j]` (`s` a slope in z) and the
+    like in x. **Returns:** `(d flux, x corners 0, x corners 1, z corners 0, z corners 1)`,
+    each `(M, M)`: `d c / 4 ∓ d raw / 2`."""
+    g = g.ravel()
+    rows = [_pixel(az, k, r, slopes=True) for k in range(taps)]
+    cols = [_pixel(ax, k, r, slopes=True) for k in range(taps)]
+    dflux = dcz = drz = dcx = drx = 0.0
+    for di, (wz, scz, swz) in enumerate(rows):
+        gx = gc = gw = 0.0
+        for dj, (wx, scx, swx) in enumerate(cols):
+            gij = g[_index(az, ax, di, dj, r)]
+            gx = gx + gij * wx
+            gc = gc + gij * scx
+            gw = gw + gij * swx
+        dflux = dflux + wz * gx
+        dcz = dcz + scz * gx
+        drz = drz + swz * gx
+        dcx = dcx + wz * gc
+        drx = drx + wz * gw
+    dcz, drz, dcx, drx = flux * dcz, flux * drz, flux * dcx, flux * drx
+    return dflux, 0.25 * dcx - 0.5 * drx, 0.25 * dcx + 0.5 * drx, 0.25 * dcz - 0.5 * drz, 0.25 * dcz + 0.5 * drz
+
+
+def _splat_cotangent(statics, residuals, cotangent):
+    """The transpose of `_splat_tangent`: `(d px, d pz, d flux)` from the `(R, R)` cotangent.
+
+    The per-cell moments are materialised (a conditional XLA does not fuse across) before the
+    transpose of the corner reads adds each cell's into its four corners: otherwise XLA
+    recomputes the whole chain of gathers and weights for every corner of every cell."""
+    r, taps = statics
+    az, ax, flux, valid = residuals
+    dflux, x0, x1, z0, z1 = materialized(
+        lambda *a: _moments(*a, r, taps), valid, az, ax, flux, cotangent.astype(flux.dtype)
+    )
+    return cell_corners_transpose(x0, x1, x0, x1), cell_corners_transpose(z0, z0, z1, z1), dflux
 
 
 def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):

@@ -160,6 +160,21 @@ def test_vmap_matches_loop():
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b), rtol=1e-10, atol=1e-10)
 
 
+def test_reverse_mode_of_vmap_with_shared_corners():
+    """Unbatched corners, batched fluxes: the corners' cotangent sums the batch (the hand-written
+    transpose mapped by `_kernels.linear_call`'s batching rule), as the reference's does."""
+    r, m = 16, 8
+    px, pz, _ = random_footprints(m, r, seed=4)
+    flux = jnp.stack([random_footprints(m, r, seed=s)[2] for s in range(3)])
+    taps = taps_for(m, r)
+    loss = lambda splat: lambda px, pz, flux: jnp.sum(  # noqa: E731
+        jnp.sin(jax.vmap(lambda f: splat(px, pz, f, r, taps), out_axes=-1)(flux)))
+    g = jax.grad(loss(box_splat), argnums=(0, 1, 2))(px, pz, flux)
+    gr = jax.grad(loss(reference_box), argnums=(0, 1, 2))(px, pz, flux)
+    for a, b in zip(g, gr):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-10)
+
+
 def test_float32_matches_reference():
     px, pz, flux = (a.astype(jnp.float32) for a in random_footprints(16, 32, seed=1, margin=2.0))
     fast = box_splat(px, pz, flux, 32, taps_for(16, 32))
