@@ -174,35 +174,44 @@ def _fields(height, depth, ior, light, valid, resolution: int, fresnel: bool):
 @_fields.defjvp
 def _fields_jvp(resolution, fresnel, primals, tangents):
     height, depth, ior, light, valid = primals
-    fields = functools.partial(_corner_fields, resolution=resolution, fresnel=fresnel)
-    out = materialized(fields, valid, height, depth, ior, light)
-    t_out = linear_call(_fields_tangent, _fields_cotangent, (resolution, fresnel), primals, tangents[:4])
+
+    def fields(height, depth, ior, light):  # `_corner_fields`, and the slopes for reverse mode
+        slopes = corner_slopes(height)
+        *rays, ex, ez = _corner_rays(*slopes, depth, ior, light, resolution, fresnel)
+        return (*rays, _entry_area(ex, ez, resolution)), slopes
+
+    out, slopes = materialized(fields, valid, height, depth, ior, light)
+    t_out = linear_call(_fields_tangent, _fields_cotangent, (resolution, fresnel), (*primals, slopes),
+                        tangents[:4])
     return out, t_out
 
 
 def _fields_tangent(statics, residuals, tangents):
     resolution, fresnel = statics
-    *args, valid = residuals
+    *args, valid, _ = residuals
     fields = functools.partial(_corner_fields, resolution=resolution, fresnel=fresnel)
     return materialized(lambda a, t: jax.jvp(fields, a, t)[1], valid, tuple(args), tuple(tangents))
 
 
 def _fields_cotangent(statics, residuals, cts):
     """The transpose of `_fields_tangent`: `(d height, d depth, d ior, d light)` from the
-    cotangents of `(px, pz, trans, landing, entry)`. Three materialised stages: the corner
-    slopes; the entry area's pullback to the entry points (recomputed from the heights); the
-    pullback of the elementwise per-corner refraction (recomputed inside, fused); then the
-    slopes' stencil transposed on materialised arrays."""
+    cotangents of `(px, pz, trans, landing, entry)`, in materialised stages (each stencil's
+    transpose reads materialised arrays, so XLA recomputes nothing per neighbour): the entry
+    points and the entry area's pullback per cell; the entry area's pullback to the corners;
+    the pullback of the elementwise per-corner refraction (recomputed inside, fused) from the
+    corner slopes of the forward run; the slopes' stencil."""
     resolution, fresnel = statics
-    height, depth, ior, light, valid = residuals
+    height, depth, ior, light, valid, slopes = residuals
     ct_px, ct_pz, ct_trans, ct_landing, ct_entry = cts
-    slopes = materialized(corner_slopes, valid, height)
+    pixel = grid.spacing(resolution)
 
     def entry_ct(h, light, ct):
         ex, ez = _entry_points(h, light)
-        return jax.vjp(lambda ex, ez: _entry_area(ex, ez, resolution), ex, ez)[1](ct)
+        clipped = lambda a: jnp.maximum(a, 0.0) / (pixel * pixel)  # noqa: E731  (`_entry_area`)
+        return ex, ez, jax.vjp(clipped, cell_area(ex, ez))[1](ct)[0]
 
-    ct_ex, ct_ez = materialized(entry_ct, valid, slopes[0], light, ct_entry)
+    ex, ez, ct_area = materialized(entry_ct, valid, slopes[0], light, ct_entry)
+    ct_ex, ct_ez = jax.vjp(cell_area, ex, ez)[1](ct_area)
 
     def rays_ct(slopes, depth, ior, light, ct):
         rays = lambda s, d, i, l: _corner_rays(*s, d, i, l, resolution, fresnel)  # noqa: E731

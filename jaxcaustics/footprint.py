@@ -293,30 +293,61 @@ def _splat_tangent(statics, residuals, tangents):
     return dimage.reshape(r, r)
 
 
+_ROW = jax.lax.GatherDimensionNumbers(offset_dims=(2,), collapsed_slice_dims=(), start_index_map=(0,))
+"""Gather `(M, M, taps)` slices of the flat map at `(M, M, 1)` start indices."""
+
+
 def _moments(az, ax, flux, g, r: int, taps: int):
     """Per cell, the cotangents of the flux and (as the corner weights of `_rect_tangents`'
     transpose) of the rectangle's centre and raw width along each axis, from the cotangent
-    map `g` gathered once per window pixel: with `G[i, j]` the window's cotangents,
-    `Σ_ij G·wz[i]·wx[j]` for the flux and `flux · Σ_ij G·s[i]·wx[j]` (`s` a slope in z) and the
-    like in x. **Returns:** `(d flux, x corners 0, x corners 1, z corners 0, z corners 1)`,
-    each `(M, M)`: `d c / 4 ∓ d raw / 2`."""
+    map `g` gathered once per window pixel (one gather per window row: 2× faster than one
+    per pixel at 128², XLA CPU).
+
+    With `G[i, j]` the window's cotangents, `wz`, `wx` the weights: `d flux = Σ_ij G·wz[i]·wx[j]`.
+    A weight's slope in the centre is `±1/width` at the pixels holding the rectangle's ends
+    (`_pixel`), so `d cz = flux/wz · (Gx[hi] − Gx[lo])` with `Gx[i] = Σ_j G[i, j]·wx[j]` at the
+    rows holding the ends, and in the raw width `d rz = flux·g/wz · ((Gx[hi] + Gx[lo])/2 −
+    d flux)`; the same along x with `Gz[j] = Σ_i wz[i]·G[i, j]`.
+
+    **Returns:** `(d flux, x corners 0, x corners 1, z corners 0, z corners 1)`, each `(M, M)`:
+    `d c / 4 ∓ d raw / 2`."""
     g = g.ravel()
-    rows = [_pixel(az, k, r, slopes=True) for k in range(taps)]
-    cols = [_pixel(ax, k, r, slopes=True) for k in range(taps)]
-    dflux = dcz = drz = dcx = drx = 0.0
-    for di, (wz, scz, swz) in enumerate(rows):
-        gx = gc = gw = 0.0
-        for dj, (wx, scx, swx) in enumerate(cols):
-            gij = g[_index(az, ax, di, dj, r)]
-            gx = gx + gij * wx
-            gc = gc + gij * scx
-            gw = gw + gij * swx
-        dflux = dflux + wz * gx
-        dcz = dcz + scz * gx
-        drz = drz + swz * gx
-        dcx = dcx + wz * gc
-        drx = drx + wz * gw
-    dcz, drz, dcx, drx = flux * dcz, flux * drz, flux * dcx, flux * drx
+
+    def ends(axis):  # per window pixel: weight, and whether it holds the rectangle's ends
+        first, lo, hi, width, _ = axis
+        out = []
+        for k in range(taps):
+            left = first.astype(lo.dtype) + (k - 0.5)
+            pix_lo = jnp.maximum(left, -0.5)
+            pix_hi = jnp.minimum(left + 1.0, r - 0.5)
+            w = jnp.maximum(jnp.clip(hi, pix_lo, pix_hi) - jnp.clip(lo, pix_lo, pix_hi), 0.0) / width
+            out.append((w, (pix_lo <= lo) & (lo < pix_hi), (pix_lo < hi) & (hi <= pix_hi)))
+        return out
+
+    rows, cols = ends(az), ends(ax)
+    gx, gz = [0.0] * taps, [0.0] * taps
+    for di in range(taps):
+        if taps <= r:  # windows on the map (`_axes`): a row's taps are contiguous, one gather
+            start = _index(az, ax, di, 0, r)[..., None]
+            window_row = jax.lax.gather(g, start, _ROW, (taps,), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+            row = [window_row[..., dj] for dj in range(taps)]
+        else:
+            row = [g.at[_index(az, ax, di, dj, r)].get(mode="promise_in_bounds") for dj in range(taps)]
+        for dj, gij in enumerate(row):
+            gx[di] = gx[di] + gij * cols[dj][0]
+            gz[dj] = gz[dj] + rows[di][0] * gij
+    dflux = sum(rows[di][0] * gx[di] for di in range(1, taps)) + rows[0][0] * gx[0]
+
+    def slopes(axis, sums, table):
+        lo = hi = 0.0
+        for (_, at_lo, at_hi), v in zip(table, sums):
+            lo = lo + jnp.where(at_lo, v, 0.0)
+            hi = hi + jnp.where(at_hi, v, 0.0)
+        f = flux / axis[3]
+        return f * (hi - lo), f * axis[4] * (0.5 * (hi + lo) - dflux)
+
+    dcz, drz = slopes(az, gx, rows)
+    dcx, drx = slopes(ax, gz, cols)
     return dflux, 0.25 * dcx - 0.5 * drx, 0.25 * dcx + 0.5 * drx, 0.25 * dcz - 0.5 * drz, 0.25 * dcz + 0.5 * drz
 
 
