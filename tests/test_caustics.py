@@ -188,6 +188,28 @@ def test_grads_wrt_optics(case):
     check_grads_compiled(f, args, modes=("fwd", "rev"))
 
 
+def test_differentiated_map_is_the_forward_map_bitwise():
+    """The primal of `vjp` and `jvp` (the custom rules' own forward runs) is the plain map, bit
+    for bit (float32, folds included)."""
+    h = (gaussian_heights(16, 0.9 * _fold_amplitude(16), width=0.2, center=(0.05, -0.02))
+         + 0.002 * random_surface(16, 7)).astype(jnp.float32)
+    f = lambda h: jc.floor_caustics(h, resolution=32, light_dir=(0.1, -1.0, 0.05))  # noqa: E731
+    plain = np.asarray(jax.jit(f)(h))
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda h: jax.vjp(f, h)[0])(h)), plain)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda h: jax.jvp(f, (h,), (h,))[0])(h)), plain)
+
+
+def test_reverse_mode_of_vmap_over_heights():
+    """A batch of heights: each member's gradient (the hand-written transposes mapped), through
+    the chromatic `vmap` inside too."""
+    hs = jnp.stack([gaussian_heights(8, 0.02, center=(0.1 * k, -0.05)) + 0.002 * random_surface(8, k)
+                    for k in range(2)])
+    loss = lambda h: jnp.sum(jnp.sin(3 * jc.floor_caustics(h, ior=jnp.array([1.33, 1.335, 1.34]), resolution=16)))  # noqa: E731
+    batched = jax.vmap(jax.grad(loss))(hs)
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(batched[k]), np.asarray(jax.grad(loss)(hs[k])), rtol=1e-12, atol=1e-12)
+
+
 def test_grads_chromatic_and_public_entry_point():
     h = gaussian_heights(8, 0.02, center=(0.03, 0.01)) + 0.002 * random_surface(8, 5)
     f = lambda h, ior: jc.floor_caustics(h, ior=ior, resolution=8, light_dir=(0.1, -1.0, 0.0))  # noqa: E731
