@@ -150,7 +150,9 @@ def linear_call(tangent_fn, cotangent_fn, statics, residuals, tangents):
 
     **Arguments:** `tangent_fn`, `cotangent_fn`: module-level functions (they are static
     parameters of the primitive); `statics`: a tuple of static Python values; `residuals`,
-    `tangents`: pytrees of arrays. `cotangent_fn` returns a pytree like `tangents`.
+    `tangents`: pytrees of arrays. `cotangent_fn(statics, residuals, cotangents, needed)`
+    returns a pytree like `tangents`; `needed`, a pytree like it of Python bools, says which
+    cotangents are wanted (the others may be anything of their shape: they are dropped).
 
     Called in a `custom_jvp` rule, this gives forward mode `tangent_fn` itself and reverse
     mode (`grad`, `linearize` + transpose) `cotangent_fn`: the way to replace JAX's
@@ -218,7 +220,8 @@ def _linear_transpose(inputs, cts_out):
     undefined = lambda x: isinstance(x, ad.UndefinedPrimal)  # noqa: E731
     for x in jax.tree_util.tree_leaves(residuals, is_leaf=undefined):
         assert not undefined(x), "linear_call: a residual is a linear input"
-    cts = cotangent_fn(statics, residuals, cts_out)
+    needed = jax.tree_util.tree_map(undefined, lin, is_leaf=undefined)
+    cts = cotangent_fn(statics, residuals, cts_out, needed)
 
     # Inputs that were arrays when bound can come back as literals (constants folded into the
     # jaxpr), which `filter_primitive_transpose` would count as static: give those a zero.
@@ -280,9 +283,9 @@ def _mapped_tangent(mapped, residuals, tangents):
     return jax.vmap(fn, in_axes=(res_axes, lin_axes), out_axes=out_axes, axis_size=size)(residuals, tangents)
 
 
-def _mapped_cotangent(mapped, residuals, cts):
+def _mapped_cotangent(mapped, residuals, cts, needed):
     _, cotangent_fn, statics, res_axes, lin_axes, out_axes, size = mapped
-    fn = lambda r, c: cotangent_fn(statics, r, c)  # noqa: E731
+    fn = lambda r, c: cotangent_fn(statics, r, c, needed)  # noqa: E731
 
     # The cotangent of an unbatched output goes to one member of the batch (the map is linear):
     # given to each, the sum below would count it `size` times.

@@ -193,7 +193,7 @@ def _fields_tangent(statics, residuals, tangents):
     return materialized(lambda a, t: jax.jvp(fields, a, t)[1], valid, tuple(args), tuple(tangents))
 
 
-def _fields_cotangent(statics, residuals, cts):
+def _fields_cotangent(statics, residuals, cts, needed):
     """The transpose of `_fields_tangent`: `(d height, d depth, d ior, d light)` from the
     cotangents of `(px, pz, trans, landing, entry)`, in materialised stages (each stencil's
     transpose reads materialised arrays, so XLA recomputes nothing per neighbour): the entry
@@ -213,13 +213,22 @@ def _fields_cotangent(statics, residuals, cts):
     ex, ez, ct_area = materialized(entry_ct, valid, slopes[0], light, ct_entry)
     ct_ex, ct_ez = jax.vjp(cell_area, ex, ez)[1](ct_area)
 
-    def rays_ct(slopes, depth, ior, light, ct):
-        rays = lambda s, d, i, l: _corner_rays(*s, d, i, l, resolution, fresnel)  # noqa: E731
-        return jax.vjp(rays, slopes, depth, ior, light)[1](ct)
+    # Only the wanted optics cotangents (each is a reduction over the corners).
+    want = tuple(needed[1:])
 
-    ct_slopes, ct_depth, ct_ior, ct_light = materialized(
-        rays_ct, valid, slopes, depth, ior, light, (ct_px, ct_pz, ct_trans, ct_landing, ct_ex, ct_ez)
+    def rays_ct(slopes, optics, ct):
+        def rays(s, *wanted):
+            it = iter(wanted)
+            d, i, l = (next(it) if w else o for w, o in zip(want, optics))
+            return _corner_rays(*s, d, i, l, resolution, fresnel)
+
+        return jax.vjp(rays, slopes, *(o for w, o in zip(want, optics) if w))[1](ct)
+
+    ct_slopes, *wanted = materialized(
+        rays_ct, valid, slopes, (depth, ior, light), (ct_px, ct_pz, ct_trans, ct_landing, ct_ex, ct_ez)
     )
+    it = iter(wanted)
+    ct_depth, ct_ior, ct_light = (next(it) if w else jnp.zeros_like(o) for w, o in zip(want, (depth, ior, light)))
     ct_height = jax.vjp(corner_slopes, height)[1](ct_slopes)[0]
     return ct_height, ct_depth, ct_ior, ct_light
 

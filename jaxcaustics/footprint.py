@@ -351,7 +351,7 @@ def _moments(az, ax, flux, g, r: int, taps: int):
     return dflux, 0.25 * dcx - 0.5 * drx, 0.25 * dcx + 0.5 * drx, 0.25 * dcz - 0.5 * drz, 0.25 * dcz + 0.5 * drz
 
 
-def _splat_cotangent(statics, residuals, cotangent):
+def _splat_cotangent(statics, residuals, cotangent, needed):
     """The transpose of `_splat_tangent`: `(d px, d pz, d flux)` from the `(R, R)` cotangent.
 
     The per-cell moments are materialised (a conditional XLA does not fuse across) before the
