@@ -244,23 +244,24 @@ def _linear_batch(axis_data, inputs, batch_axes, **params):
     transpose summing the batch out of the cotangent of an unbatched tangent."""
     dynamic = iter(range(len(inputs)))
     flat = [next(dynamic) if x is _MISSING else x for x in params["static"]]
-    tangent_fn, cotangent_fn, statics, residuals, tangents = jax.tree_util.tree_unflatten(params["treedef"], flat)
+    tangent_fn, cotangent_fn, statics, residuals, tangents = jax.tree_util.tree_unflatten(
+        params["treedef"], flat)
     # `residuals`, `tangents`: trees of input positions (every leaf is an array, `linear_call`).
     moved = [x if b is None else jnp.moveaxis(x, b, 0) for x, b in zip(inputs, batch_axes)]
     axis = lambda i: None if batch_axes[i] is None else 0  # noqa: E731
     res_axes, lin_axes = (jax.tree_util.tree_map(axis, t) for t in (residuals, tangents))
     res, lin = (jax.tree_util.tree_map(lambda i: moved[i], t) for t in (residuals, tangents))
 
-    def flat_fn(*xs):
-        r, t = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure((res, lin)), xs)
-        return jax.tree_util.tree_leaves(tangent_fn(statics, r, t))
+    # The inputs are the residuals' leaves, then the tangents' (`linear_call`).
+    structure = jax.tree_util.tree_structure((residuals, tangents))
 
-    unbatched = [jax.ShapeDtypeStruct(jnp.shape(x)[1:] if b is not None else jnp.shape(x), x.dtype)
-                 for x, b in zip(jax.tree_util.tree_leaves((res, lin)), jax.tree_util.tree_leaves((res_axes, lin_axes), is_leaf=lambda a: a is None))]
-    in_batched = [b is not None for b in jax.tree_util.tree_leaves((res_axes, lin_axes), is_leaf=lambda a: a is None)]
-    closed = jax.make_jaxpr(flat_fn)(*unbatched)
-    _, out_batched = _batching.batch_jaxpr(closed, axis_data, in_batched, False)
-    out_tree = jax.tree_util.tree_structure(eqx.filter_eval_shape(tangent_fn, statics, _structs(residuals, inputs, batch_axes), _structs(tangents, inputs, batch_axes)))
+    def fn(*xs):
+        return tangent_fn(statics, *jax.tree_util.tree_unflatten(structure, xs))
+
+    unbatched = _structs(list(range(len(inputs))), inputs, batch_axes)
+    closed = jax.make_jaxpr(lambda *xs: jax.tree_util.tree_leaves(fn(*xs)))(*unbatched)
+    _, out_batched = _batching.batch_jaxpr(closed, axis_data, [b is not None for b in batch_axes], False)
+    out_tree = jax.tree_util.tree_structure(jax.eval_shape(fn, *unbatched))
     out_axes = jax.tree_util.tree_unflatten(out_tree, [0 if b else None for b in out_batched])
     mapped = (tangent_fn, cotangent_fn, statics, res_axes, lin_axes, out_axes, axis_data.size)
     out = linear_call(_mapped_tangent, _mapped_cotangent, mapped, res, lin)

@@ -19,16 +19,22 @@ intensity is low) are concentrated onto that width, conserving their flux.
 `box_splat` is fast in both modes of differentiation (XLA CPU): its `custom_jvp` tangent is
 linear in the tangents of the flux and of each rectangle's centre and width, with
 piecewise-constant slopes (±1/width where an end of the rectangle lies in a pixel, zero where
-the width is clipped), and one scatter-add per window pixel. Reverse mode therefore becomes a
-gather of the cotangent map per window pixel and elementwise products. For windows up to
-`UNROLL_TAPS` a side only `(M, M)` per-axis data (window start, rectangle ends, width) is
-materialised in a `lax.cond`, together with the flux, and each window pixel's weight and
-slopes are recomputed from it by exact arithmetic (bitwise the same in every copy XLA makes),
-in unrolled code: no loop, so no stacked loop residuals. The map itself gets each cell's
-`taps × taps` window in one scatter of whole windows (`_kernels.scatter_add_windows`,
-1.3–2× faster than `taps²` flat scatter-adds at 512² → 1536², where the map outgrows the
-cache); the tangent keeps the flat scatter-adds, whose transpose is cheaper. Wider windows use `lax.scan`s
-(compiles once for any window) over weights and slopes materialised in the conditional.
+the width is clipped), and one scatter-add per window pixel. For windows up to `UNROLL_TAPS`
+a side only `(M, M)` per-axis data (window start, rectangle ends, width) is materialised in a
+`lax.cond`, together with the flux, and each window pixel's weight and slopes are recomputed
+from it by exact arithmetic (bitwise the same in every copy XLA makes), in unrolled code: no
+loop, so no stacked loop residuals. The map itself gets each cell's `taps × taps` window in
+one scatter of whole windows (`_kernels.scatter_add_windows`, 1.3–2× faster than `taps²` flat
+scatter-adds at 512² → 1536², where the map outgrows the cache). Reverse mode does not take
+JAX's transpose of that tangent but its closed form (`_splat_cotangent`, through
+`_kernels.linear_call`, so that forward mode keeps the tangent): the cotangent map gathered once
+per window row, per cell the flux's cotangent and those of the rectangle's centre and width
+(which need the gathered sums only at the two pixels holding its ends), materialised, then
+added into the cell's four corners: about half the time of the transpose (with
+`caustics`' staged pullback, `floor_caustics`' gradient is 2.2–2.8× its forward from 128 → 128
+to 256 → 512, was 3.9–5.3×; side by side, load ~3). Wider windows use `lax.scan`s
+(compiles once for any window) over weights and slopes materialised in the conditional, and
+JAX's transpose.
 """
 
 from __future__ import annotations
