@@ -204,10 +204,12 @@ def test_reverse_mode_of_vmap_over_heights():
     the chromatic `vmap` inside too."""
     hs = jnp.stack([gaussian_heights(8, 0.02, center=(0.1 * k, -0.05)) + 0.002 * random_surface(8, k)
                     for k in range(2)])
-    loss = lambda h: jnp.sum(jnp.sin(3 * jc.floor_caustics(h, ior=jnp.array([1.33, 1.335, 1.34]), resolution=16)))  # noqa: E731
-    batched = jax.vmap(jax.grad(loss))(hs)
+    ior = jnp.array([1.33, 1.335, 1.34])
+    grad = jax.grad(lambda h: jnp.sum(jnp.sin(3 * jc.floor_caustics(h, ior=ior, resolution=8))))
+    batched = jax.jit(jax.vmap(grad))(hs)
+    single = jax.jit(grad)
     for k in range(2):
-        np.testing.assert_allclose(np.asarray(batched[k]), np.asarray(jax.grad(loss)(hs[k])), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(batched[k]), np.asarray(single(hs[k])), rtol=1e-12, atol=1e-12)
 
 
 def test_grads_chromatic_and_public_entry_point():
