@@ -19,16 +19,22 @@ intensity is low) are concentrated onto that width, conserving their flux.
 `box_splat` is fast in both modes of differentiation (XLA CPU): its `custom_jvp` tangent is
 linear in the tangents of the flux and of each rectangle's centre and width, with
 piecewise-constant slopes (±1/width where an end of the rectangle lies in a pixel, zero where
-the width is clipped), and one scatter-add per window pixel. Reverse mode therefore becomes a
-gather of the cotangent map per window pixel and elementwise products. For windows up to
-`UNROLL_TAPS` a side only `(M, M)` per-axis data (window start, rectangle ends, width) is
-materialised in a `lax.cond`, together with the flux, and each window pixel's weight and
-slopes are recomputed from it by exact arithmetic (bitwise the same in every copy XLA makes),
-in unrolled code: no loop, so no stacked loop residuals. The map itself gets each cell's
-`taps × taps` window in one scatter of whole windows (`_kernels.scatter_add_windows`,
-1.3–2× faster than `taps²` flat scatter-adds at 512² → 1536², where the map outgrows the
-cache); the tangent keeps the flat scatter-adds, whose transpose is cheaper. Wider windows use `lax.scan`s
-(compiles once for any window) over weights and slopes materialised in the conditional.
+the width is clipped), and one scatter-add per window pixel. For windows up to `UNROLL_TAPS`
+a side only `(M, M)` per-axis data (window start, rectangle ends, width) is materialised in a
+`lax.cond`, together with the flux, and each window pixel's weight and slopes are recomputed
+from it by exact arithmetic (bitwise the same in every copy XLA makes), in unrolled code: no
+loop, so no stacked loop residuals. The map itself gets each cell's `taps × taps` window in
+one scatter of whole windows (`_kernels.scatter_add_windows`, 1.3–2× faster than `taps²` flat
+scatter-adds at 512² → 1536², where the map outgrows the cache). Reverse mode does not take
+JAX's transpose of that tangent but its closed form (`_splat_cotangent`, through
+`_kernels.linear_call`, so that forward mode keeps the tangent): the cotangent map gathered once
+per window row, per cell the flux's cotangent and those of the rectangle's centre and width
+(which need the gathered sums only at the two pixels holding its ends), materialised, then
+added into the cell's four corners: about half the time of the transpose (with
+`caustics`' staged pullback, `floor_caustics`' gradient is 2.2–2.8× its forward from 128 → 128
+to 256 → 512, was 3.9–5.3×; side by side, load ~3). Wider windows use `lax.scan`s
+(compiles once for any window) over weights and slopes materialised in the conditional, and
+JAX's transpose.
 """
 
 from __future__ import annotations
@@ -38,7 +44,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._kernels import cell_corners, materialized, scatter_add, scatter_add_windows
+from ._kernels import (
+    cell_corners,
+    cell_corners_transpose,
+    linear_call,
+    materialized,
+    scatter_add,
+    scatter_add_windows,
+)
 
 MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
@@ -245,8 +258,8 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     px, pz, flux, valid = primals
     dpx, dpz, dflux, _ = tangents
     r = resolution
-    dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
     if taps > UNROLL_TAPS:
+        dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
         (i0, az, j0, ax), (cz, rz, cx, rx) = materialized(
             lambda x, z: _box_slopes(x, z, taps, r), valid, px, pz
         )
@@ -256,22 +269,106 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     # (The flux passes through the conditional too: materialised, not recomputed per tap.)
     az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, r), f), valid, px, pz, flux)
     image = _unrolled(az, ax, flux, r, taps)
+    # Forward mode runs `_splat_tangent`; reverse mode its closed-form transpose.
+    dimage = linear_call(_splat_tangent, _splat_cotangent, (r, taps), (az, ax, flux, valid), (dpx, dpz, dflux))
+    return image, dimage
+
+
+def _splat_tangent(statics, residuals, tangents):
+    """The tangent of the unrolled splat, `(R, R)`: `d(flux·az[di]·ax[dj])` scatter-added at
+    every window pixel, from the materialised axes `(az, ax, flux, valid)` and the tangents
+    `(dpx, dpz, dflux)`."""
+    r, taps = statics
+    az, ax, flux, _ = residuals
+    dpx, dpz, dflux = tangents
+    dcz, drz, dcx, drx = _rect_tangents(dpx, dpz)
     rows, cols = [], []
     for k in range(taps):
         w, sc, sw = _pixel(az, k, r, slopes=True)
         rows.append((w, sc * dcz + sw * drz))
         w, sc, sw = _pixel(ax, k, r, slopes=True)
         cols.append((w, sc * dcx + sw * drx))
-    # The tangent keeps one flat scatter-add per window pixel: its transpose (reverse mode)
-    # is then flat gathers and elementwise products; a window scatter's transpose, a window
-    # gather reduced over the window, measured 2× slower (256² and 512² → 1536²).
+    # The tangent keeps one flat scatter-add per window pixel (a window scatter's transpose, a
+    # window gather reduced over the window, measured 2× slower before `_splat_cotangent`).
     dimage = jnp.zeros((r * r,), flux.dtype)
     for di, (wz, dwz) in enumerate(rows):
         fz = flux * wz
         dfz = dflux * wz + flux * dwz  # d(flux · az[di])
         for dj, (wx, dwx) in enumerate(cols):
             dimage = scatter_add(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
-    return image, dimage.reshape(r, r)
+    return dimage.reshape(r, r)
+
+
+_ROW = jax.lax.GatherDimensionNumbers(offset_dims=(2,), collapsed_slice_dims=(), start_index_map=(0,))
+"""Gather `(M, M, taps)` slices of the flat map at `(M, M, 1)` start indices."""
+
+
+def _moments(az, ax, flux, g, r: int, taps: int):
+    """Per cell, the cotangents of the flux and (as the corner weights of `_rect_tangents`'
+    transpose) of the rectangle's centre and raw width along each axis, from the cotangent
+    map `g` gathered once per window pixel (one gather per window row: 2× faster than one
+    per pixel at 128², XLA CPU).
+
+    With `G[i, j]` the window's cotangents, `wz`, `wx` the weights: `d flux = Σ_ij G·wz[i]·wx[j]`.
+    A weight's slope in the centre is `±1/width` at the pixels holding the rectangle's ends
+    (`_pixel`), so `d cz = flux/wz · (Gx[hi] − Gx[lo])` with `Gx[i] = Σ_j G[i, j]·wx[j]` at the
+    rows holding the ends, and in the raw width `d rz = flux·g/wz · ((Gx[hi] + Gx[lo])/2 −
+    d flux)`; the same along x with `Gz[j] = Σ_i wz[i]·G[i, j]`.
+
+    **Returns:** `(d flux, x corners 0, x corners 1, z corners 0, z corners 1)`, each `(M, M)`:
+    `d c / 4 ∓ d raw / 2`."""
+    g = g.ravel()
+
+    def ends(axis):  # per window pixel: weight, and whether it holds the rectangle's ends
+        first, lo, hi, width, _ = axis
+        out = []
+        for k in range(taps):
+            left = first.astype(lo.dtype) + (k - 0.5)
+            pix_lo = jnp.maximum(left, -0.5)
+            pix_hi = jnp.minimum(left + 1.0, r - 0.5)
+            w = jnp.maximum(jnp.clip(hi, pix_lo, pix_hi) - jnp.clip(lo, pix_lo, pix_hi), 0.0) / width
+            out.append((w, (pix_lo <= lo) & (lo < pix_hi), (pix_lo < hi) & (hi <= pix_hi)))
+        return out
+
+    rows, cols = ends(az), ends(ax)
+    gx, gz = [0.0] * taps, [0.0] * taps
+    for di in range(taps):
+        if taps <= r:  # windows on the map (`_axes`): a row's taps are contiguous, one gather
+            start = _index(az, ax, di, 0, r)[..., None]
+            window_row = jax.lax.gather(g, start, _ROW, (taps,), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+            row = [window_row[..., dj] for dj in range(taps)]
+        else:
+            row = [g.at[_index(az, ax, di, dj, r)].get(mode="promise_in_bounds") for dj in range(taps)]
+        for dj, gij in enumerate(row):
+            gx[di] = gx[di] + gij * cols[dj][0]
+            gz[dj] = gz[dj] + rows[di][0] * gij
+    dflux = sum(rows[di][0] * gx[di] for di in range(1, taps)) + rows[0][0] * gx[0]
+
+    def slopes(axis, sums, table):
+        lo = hi = 0.0
+        for (_, at_lo, at_hi), v in zip(table, sums):
+            lo = lo + jnp.where(at_lo, v, 0.0)
+            hi = hi + jnp.where(at_hi, v, 0.0)
+        f = flux / axis[3]
+        return f * (hi - lo), f * axis[4] * (0.5 * (hi + lo) - dflux)
+
+    dcz, drz = slopes(az, gx, rows)
+    dcx, drx = slopes(ax, gz, cols)
+    return dflux, 0.25 * dcx - 0.5 * drx, 0.25 * dcx + 0.5 * drx, 0.25 * dcz - 0.5 * drz, 0.25 * dcz + 0.5 * drz
+
+
+def _splat_cotangent(statics, residuals, cotangent, needed):
+    """The transpose of `_splat_tangent`: `(d px, d pz, d flux)` from the `(R, R)` cotangent.
+
+    The per-cell moments are materialised (a conditional XLA does not fuse across) before the
+    transpose of the corner reads adds each cell's into its four corners: otherwise XLA
+    recomputes the whole chain of gathers and weights for every corner of every cell."""
+    r, taps = statics
+    az, ax, flux, valid = residuals
+    dflux, x0, x1, z0, z1 = materialized(
+        lambda *a: _moments(*a, r, taps), valid, az, ax, flux, cotangent.astype(flux.dtype)
+    )
+    return cell_corners_transpose(x0, x1, x0, x1), cell_corners_transpose(z0, z0, z1, z1), dflux
 
 
 def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
