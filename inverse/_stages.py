@@ -20,6 +20,7 @@ import numpy as np
 
 import jaxcaustics as jc
 from jaxcaustics._checks import check_grid_size, check_int, check_scalar
+from jaxcaustics._kernels import forward_only
 from jaxcaustics.caustics import model_refine
 
 from ._solve import blur, blur_matrix, host_blur_matrix, make_solver, solve
@@ -122,7 +123,8 @@ def _dense_jacobian_residual_jvp(primals, tangents, *, config: StageConfig):
         r = _stage_residual(z, args, config)
         return r, r
 
-    jac, r = jax.jacfwd(both, has_aux=True)(z)
+    with forward_only():  # the Jacobian's tangents are never transposed
+        jac, r = jax.jacfwd(both, has_aux=True)(z)
     if tz is None:
         return r, None
     return r, jac.reshape(r.shape[0], -1) @ tz.reshape(-1)

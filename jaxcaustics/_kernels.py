@@ -14,6 +14,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import equinox as eqx
 import equinox.internal as eqxi
 import jax
@@ -144,7 +147,7 @@ def scatter_add_taps(resolution: int, i0, j0, windows):
 # Linear maps with a hand-written transpose
 
 
-def linear_call(tangent_fn, cotangent_fn, statics, residuals, tangents):
+def linear_call(tangent_fn, cotangent_fn, statics, residuals, tangents, plain: bool = False):
     """`tangent_fn(statics, residuals, tangents)`, linear in `tangents`, as a primitive whose
     transpose is `cotangent_fn(statics, residuals, cotangents)`.
 
@@ -159,11 +162,40 @@ def linear_call(tangent_fn, cotangent_fn, statics, residuals, tangents):
     transpose of a tangent (which on XLA CPU can be slow: gathers per scatter, elementwise
     chains recomputed in every stencil neighbour) while keeping `jvp`. `vmap` maps the
     functions; a tangent of the residuals (second order) is JAX's own JVP of `tangent_fn`.
+    With static `plain`, `tangent_fn` is called as plain JAX code instead (see `forward_only`).
     """
+    if plain:
+        return tangent_fn(statics, residuals, tangents)
     # Every leaf an array (Python and literal scalars too): the primitive keeps non-array
     # leaves as static parameters, which must not carry (co)tangents.
     residuals, tangents = jax.tree_util.tree_map(jnp.asarray, (residuals, tangents))
     return eqxi.filter_primitive_bind(_linear_p, tangent_fn, cotangent_fn, statics, residuals, tangents)
+
+
+_FORWARD_ONLY = contextvars.ContextVar("jaxcaustics_forward_only", default=False)
+
+
+@contextlib.contextmanager
+def forward_only():
+    """Code traced inside this context promises forward mode only: `caustics.floor_caustics`
+    (and `floor_flux`) called in it give their custom rules' tangents as plain JAX code
+    (`linear_call(..., plain=True)`, no primitive), for tangents that are never transposed,
+    such as a Jacobian built by `jax.jacfwd`. The same numbers; traced and lowered without
+    the primitive's batching rule, which traces the map again: the droplet fits' stage
+    programs traced in 4.5–4.9 s with the primitive against ~2 s without. The context is read
+    once, when `floor_caustics` is called, into a static argument of its jitted program, so
+    the two variants are separate programs (JAX caches the JVP of a jitted program per
+    program); a reverse-mode pass over the plain variant still works (JAX's own transpose)."""
+    token = _FORWARD_ONLY.set(True)
+    try:
+        yield
+    finally:
+        _FORWARD_ONLY.reset(token)
+
+
+def forward_only_active() -> bool:
+    """Whether the caller is inside `forward_only`."""
+    return _FORWARD_ONLY.get()
 
 
 def _linear_impl(tangent_fn, cotangent_fn, statics, residuals, tangents):

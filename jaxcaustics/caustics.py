@@ -36,10 +36,9 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import grid
-from ._kernels import cell_area, cell_corners, cell_mean, linear_call, materialized
+from ._kernels import cell_area, cell_corners, cell_mean, forward_only_active, linear_call, materialized
 from ._refine import refine as refine_heights
 from ._splat import splat_cells
 from .footprint import box_splat
@@ -160,8 +159,8 @@ def _entry_area(ex, ez, resolution: int):
     return jnp.maximum(cell_area(ex, ez), 0.0) / (pixel * pixel)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6))
-def _fields(height, depth, ior, light, valid, resolution: int, fresnel: bool):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
+def _fields(height, depth, ior, light, valid, resolution: int, fresnel: bool, plain: bool):
     """`_corner_fields`, materialised (`valid` as for `_kernels.materialized`).
 
     Differentiated stage by stage (`_fields_cotangent`): JAX's own transpose of the whole
@@ -172,7 +171,7 @@ def _fields(height, depth, ior, light, valid, resolution: int, fresnel: bool):
 
 
 @_fields.defjvp
-def _fields_jvp(resolution, fresnel, primals, tangents):
+def _fields_jvp(resolution, fresnel, plain, primals, tangents):
     height, depth, ior, light, valid = primals
 
     def fields(height, depth, ior, light):  # `_corner_fields`, and the slopes for reverse mode
@@ -182,7 +181,7 @@ def _fields_jvp(resolution, fresnel, primals, tangents):
 
     out, slopes = materialized(fields, valid, height, depth, ior, light)
     t_out = linear_call(_fields_tangent, _fields_cotangent, (resolution, fresnel), (*primals, slopes),
-                        tangents[:4])
+                        tangents[:4], plain=plain)
     return out, t_out
 
 
@@ -261,8 +260,10 @@ def _triangle_map(height, depth, ior, light, valid, resolution: int, samples: in
     return image, jnp.sum(entry * per_triangle(trans))
 
 
-def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool, method: str):
-    """Traced core for one scalar `ior`: `(map (R, R), transmitted flux, landed flux)`.
+def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fresnel: bool, method: str,
+               plain: bool = False):
+    """Traced core for one scalar `ior`: `(map (R, R), transmitted flux, landed flux)`;
+    static `plain`: the custom rules' tangents as plain JAX code (`_kernels.forward_only`).
 
     Fluxes are world areas of flat-water-equivalent irradiance.
     """
@@ -273,14 +274,14 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     if method == "triangles":
         image, transmitted = _triangle_map(height, depth, ior, light, valid, resolution, samples, fresnel)
         return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
-    px, pz, trans, landing, entry = _fields(height, depth, ior, light, valid, resolution, fresnel)
+    px, pz, trans, landing, entry = _fields(height, depth, ior, light, valid, resolution, fresnel, plain)
     if method == "box":
         flux = jnp.repeat(jnp.repeat(entry * cell_mean(landing), samples, 0), samples, 1)
         taps = -(-resolution // (height.shape[-1] * samples)) + 2
         # Weights materialised inside `box_splat` (custom JVP: reverse mode is gathers).
         image = box_splat(
             _subdivide(px, samples), _subdivide(pz, samples), flux / samples**2, resolution, taps,
-            valid=valid,
+            valid=valid, plain_tangents=plain,
         )
         transmitted = jnp.sum(entry * cell_mean(trans))
     else:
@@ -292,9 +293,10 @@ def _floor_map(height, depth, ior, light_dir, resolution: int, samples: int, fre
     return image, transmitted * pixel_area, jnp.sum(image) * pixel_area
 
 
-def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel, method="box", refine=1):
+def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel, method="box", refine=1,
+                    plain=False):
     height = refine_heights(height, refine)
-    core = lambda i: _floor_map(height, depth, i, light_dir, resolution, samples, fresnel, method)  # noqa: E731
+    core = lambda i: _floor_map(height, depth, i, light_dir, resolution, samples, fresnel, method, plain)  # noqa: E731
     if jnp.ndim(ior) == 0:
         return core(ior)
     image, entering, landed = jax.vmap(core)(ior)
@@ -302,7 +304,7 @@ def _floor_caustics(height, depth, ior, light_dir, resolution, samples, fresnel,
 
 
 _floor_caustics_jit = jax.jit(
-    _floor_caustics, static_argnames=("resolution", "samples", "fresnel", "method", "refine")
+    _floor_caustics, static_argnames=("resolution", "samples", "fresnel", "method", "refine", "plain")
 )
 
 
@@ -370,7 +372,8 @@ def floor_caustics(
     """
     args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel, refine)
     return _floor_caustics_jit(
-        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine,
+        plain=forward_only_active(),
     )[0]
 
 
@@ -395,6 +398,7 @@ def floor_flux(
     """
     args = _prepare(height, depth, ior, light_dir, resolution, samples, method, fresnel, refine)
     _, entering, landed = _floor_caustics_jit(
-        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine
+        *args[:4], resolution=args[4], samples=args[5], fresnel=fresnel, method=method, refine=refine,
+        plain=forward_only_active(),
     )
     return entering, landed

@@ -235,8 +235,8 @@ def _unrolled(az, ax, flux, resolution: int, taps: int):
     return scatter_add_windows(r, az[0], ax[0], windows)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
-def _box_splat(px, pz, flux, valid, resolution: int, taps: int):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5, 6))
+def _box_splat(px, pz, flux, valid, resolution: int, taps: int, plain: bool = False):
     if taps <= UNROLL_TAPS:
         az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, resolution), f), valid, px, pz, flux)
         return _unrolled(az, ax, flux, resolution, taps)
@@ -254,7 +254,7 @@ def _rect_tangents(dpx, dpz):
 
 
 @_box_splat.defjvp
-def _box_splat_jvp(resolution, taps, primals, tangents):
+def _box_splat_jvp(resolution, taps, plain, primals, tangents):
     px, pz, flux, valid = primals
     dpx, dpz, dflux, _ = tangents
     r = resolution
@@ -270,7 +270,8 @@ def _box_splat_jvp(resolution, taps, primals, tangents):
     az, ax, flux = materialized(lambda x, z, f: (*_axes(x, z, taps, r), f), valid, px, pz, flux)
     image = _unrolled(az, ax, flux, r, taps)
     # Forward mode runs `_splat_tangent`; reverse mode its closed-form transpose.
-    dimage = linear_call(_splat_tangent, _splat_cotangent, (r, taps), (az, ax, flux, valid), (dpx, dpz, dflux))
+    dimage = linear_call(_splat_tangent, _splat_cotangent, (r, taps), (az, ax, flux, valid), (dpx, dpz, dflux),
+                         plain=plain)
     return image, dimage
 
 
@@ -371,7 +372,7 @@ def _splat_cotangent(statics, residuals, cotangent, needed):
     return cell_corners_transpose(x0, x1, x0, x1), cell_corners_transpose(z0, z0, z1, z1), dflux
 
 
-def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
+def box_splat(px, pz, flux, resolution: int, taps: int, valid=None, plain_tangents: bool = False):
     """Deposit each cell's flux over the axis-aligned rectangle of its refracted footprint.
 
     **Arguments:**
@@ -389,4 +390,4 @@ def box_splat(px, pz, flux, resolution: int, taps: int, valid=None):
     """
     if valid is None:
         valid = px[0, 0] == px[0, 0]
-    return _box_splat(px, pz, flux, jnp.asarray(valid), resolution, taps)
+    return _box_splat(px, pz, flux, jnp.asarray(valid), resolution, taps, plain_tangents)

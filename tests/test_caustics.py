@@ -199,6 +199,29 @@ def test_differentiated_map_is_the_forward_map_bitwise():
     np.testing.assert_array_equal(np.asarray(jax.jit(lambda h: jax.jvp(f, (h,), (h,))[0])(h)), plain)
 
 
+def test_forward_only_tangents_are_plain_code_with_the_same_numbers():
+    """Inside `_kernels.forward_only` (the droplet fits' forward-mode Jacobians) the custom
+    rules' tangents run as plain JAX code: the same Jacobian, and no `linear_call` primitive
+    left in the program."""
+    from jaxcaustics._kernels import forward_only
+
+    h = gaussian_heights(8, 0.02, center=(0.05, -0.02)) + 0.002 * random_surface(8, 3)
+    f = lambda h: jc.floor_caustics(h, resolution=16, light_dir=(0.1, -1.0, 0.05))  # noqa: E731
+
+    def plain(transform):
+        def g(h):
+            with forward_only():
+                return transform(h)
+
+        return g
+
+    jvp = lambda h: jax.jvp(f, (h,), (jnp.cos(7 * h),))[1]  # noqa: E731
+    assert "jaxcaustics_linear" in str(jax.make_jaxpr(jvp)(h))
+    assert "jaxcaustics_linear" not in str(jax.make_jaxpr(plain(jvp))(h))
+    for transform in (jvp, jax.jacfwd(f)):
+        np.testing.assert_array_equal(np.asarray(jax.jit(plain(transform))(h)), np.asarray(jax.jit(transform)(h)))
+
+
 def test_reverse_mode_of_vmap_over_heights():
     """A batch of heights: each member's gradient (the hand-written transposes mapped), through
     the chromatic `vmap` inside too."""
