@@ -9,7 +9,8 @@
 - `cell_corners` / `cell_mean` / `cell_area`: the cells of an `(N+1, N+1)` corner lattice;
   `cell_corners_transpose`, the transpose of `cell_corners`.
 - `linear_call`: a linear map with a hand-written transpose (forward mode runs the map,
-  reverse mode its transpose), for tangents whose automatic transpose is slow.
+  reverse mode its transpose), for tangents whose automatic transpose is slow;
+  `abstract_eval`, the shape rule of such equinox primitives (also `water_adjoint`'s).
 """
 
 from __future__ import annotations
@@ -208,11 +209,20 @@ def _to_struct(x):
     return x
 
 
-@eqxi.filter_primitive_def
-def _linear_abstract(*inputs):
-    inputs = jax.tree_util.tree_map(_to_struct, inputs)
-    out = eqx.filter_eval_shape(_linear_impl, *inputs)
-    return jax.tree_util.tree_map(lambda s: jax.core.ShapedArray(s.shape, s.dtype), out)
+def abstract_eval(fn):
+    """The abstract evaluation rule (`eqxi.create_vprim`) of a primitive that computes
+    `fn(*inputs)`: the shapes and dtypes `fn` gives for the inputs' (by `eqx.filter_eval_shape`)."""
+
+    @eqxi.filter_primitive_def
+    def rule(*inputs):
+        inputs = jax.tree_util.tree_map(_to_struct, inputs)
+        out = eqx.filter_eval_shape(fn, *inputs)
+        return jax.tree_util.tree_map(lambda s: jax.core.ShapedArray(s.shape, s.dtype), out)
+
+    return rule
+
+
+_linear_abstract = abstract_eval(_linear_impl)
 
 
 def _is_float(x):

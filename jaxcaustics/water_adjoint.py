@@ -34,13 +34,13 @@ from __future__ import annotations
 
 import functools
 
-import equinox as eqx
 import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 from jax.interpreters import ad
 
 from . import water, water_kernel
+from ._kernels import abstract_eval
 
 
 def _plain(boundary, steps, save_every, h, v, k, lam, drops, start, packed=False):
@@ -241,17 +241,7 @@ def _split(inputs):
     return (boundary, steps, save_every, k, lam, drops, start), (th, tv, tdrops)
 
 
-def _to_struct(x):
-    if isinstance(x, jax.core.ShapedArray):
-        return jax.ShapeDtypeStruct(x.shape, x.dtype)
-    return x
-
-
-@eqxi.filter_primitive_def
-def _abstract_eval(*inputs):
-    inputs = jax.tree_util.tree_map(_to_struct, inputs)
-    out = eqx.filter_eval_shape(_tangent, *inputs)
-    return jax.tree_util.tree_map(lambda s: jax.core.ShapedArray(s.shape, s.dtype), out)
+_abstract_eval = abstract_eval(_tangent)
 
 
 @eqxi.filter_primitive_jvp
