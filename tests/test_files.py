@@ -1,7 +1,9 @@
 """Atomic, verified writes: a failure never replaces a good file; a full disk raises `OSError`.
 
 The full-disk tests run a child Python in a private mount namespace over a 64 KiB tmpfs that
-is filled up (root with `unshare` and `mount`; skipped with the reason elsewhere).
+is filled up (root with `unshare` and `mount`); elsewhere, in an ordinary folder, where
+"filling the disk" lowers the process's file-size limit to 64 bytes (`RLIMIT_FSIZE`, `SIGXFSZ`
+ignored: a later write past it fails with `EFBIG`, as one on a full disk fails with `ENOSPC`).
 """
 
 from __future__ import annotations
@@ -112,13 +114,20 @@ def test_check_distinct_sees_links(tmp_path):
 # -- a full disk ------------------------------------------------------------------------------
 
 CHILD_PRELUDE = """
-import json, os, subprocess, sys
+import json, os, resource, signal, subprocess, sys
 import numpy as np
 d = sys.argv[1]
+size_limit = sys.argv[2:] == ["size-limit"]  # no tmpfs (see the module docstring)
+if size_limit:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
 
 def fill():
     # the rest of the file system, until the disk is full (unbuffered: no flush at close)
     fd = os.open(os.path.join(d, "filler"), os.O_WRONLY | os.O_CREAT)
+    if size_limit:  # from now on no file grows past 64 bytes, in this process and its children
+        os.close(fd)  # (64: `tempfile`'s probe of a writable folder still passes)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64, 64))
+        return
     try:
         for chunk in (4096, 512, 1):
             try:
@@ -135,23 +144,28 @@ def report(**kw):
 """
 
 
-def _full_disk(tmp_path, body: str) -> dict:
-    """Run `body` (after `CHILD_PRELUDE`) in a child Python whose `d` is a 64 KiB tmpfs."""
-    if os.geteuid() != 0:
-        pytest.skip("needs root to mount a small tmpfs in a private mount namespace")
-    if shutil.which("unshare") is None:
-        pytest.skip("needs util-linux `unshare` for a private mount namespace")
-    mnt = tmp_path / "small"
-    mnt.mkdir()
+def _tmpfs_mountable(mnt) -> bool:
+    """Whether a 64 KiB tmpfs mounts on `mnt` in a private mount namespace (root, `unshare`)."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return False
     probe = subprocess.run(["unshare", "-m", "sh", "-c", 'mount -t tmpfs -o size=64k tmpfs "$0"', str(mnt)],
                            capture_output=True, text=True, timeout=60)
-    if probe.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs in a private mount namespace: {probe.stderr.strip()}")
+    return probe.returncode == 0
+
+
+def _full_disk(tmp_path, body: str) -> dict:
+    """Run `body` (after `CHILD_PRELUDE`) in a child Python whose `d` is a 64 KiB tmpfs, or
+    where none mounts, a folder in a process whose `fill()` lowers the file-size limit."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
     code = CHILD_PRELUDE + textwrap.dedent(body)
-    r = subprocess.run(
-        ["unshare", "-m", "sh", "-c", 'mount -t tmpfs -o size=64k tmpfs "$0" && exec "$1" -c "$2" "$0"',
-         str(mnt), sys.executable, code],
-        capture_output=True, text=True, timeout=300)
+    if _tmpfs_mountable(mnt):
+        cmd = ["unshare", "-m", "sh", "-c", 'mount -t tmpfs -o size=64k tmpfs "$0" && exec "$1" -c "$2" "$0"',
+               str(mnt), sys.executable, code]
+    else:
+        cmd = [sys.executable, "-c", code, str(mnt), "size-limit"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONDONTWRITEBYTECODE="1"))
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
     assert r.returncode == 0 and lines, f"child failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
     return json.loads(lines[-1][len("RESULT "):])
