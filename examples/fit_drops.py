@@ -21,10 +21,12 @@ import jaxcaustics as jc
 from inverse.plot import write_drop_summary
 from jaxcaustics.compile_cache import enable_compile_cache
 from jaxcaustics.files import write_json
+from jaxcaustics.host_memory import keep_freed_memory
 
 
 def main(out="out"):
     enable_compile_cache()
+    keep_freed_memory()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n, steps = 128, 80

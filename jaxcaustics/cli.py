@@ -224,8 +224,10 @@ def main(argv=None) -> int:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     prefix = f"jaxcaustics {args.command}: error:"
     from .compile_cache import enable_compile_cache
+    from .host_memory import keep_freed_memory
 
     enable_compile_cache()  # first runs are compile-bound; JAXCAUSTICS_NO_COMPILE_CACHE=1 opts out
+    keep_freed_memory()  # no page faults per call; JAXCAUSTICS_RETURN_FREED_MEMORY=1 opts out
     try:
         return args.func(args)
     except (ValueError, TypeError) as e:

@@ -334,6 +334,7 @@ def test_registry_lists_commands_and_benchmarks():
     benchmarks = {ep.name: ep.value for ep in entry_points(group=cli.BENCHMARKS)}
     assert benchmarks == {"water": "jaxcaustics.benchmarks.water:main",
                           "caustics": "jaxcaustics.benchmarks.caustics:main",
+                          "renou": "jaxcaustics.benchmarks.caustics:renou_main",
                           "inverse": "inverse.bench:main",
                           "scene": "jaxcaustics.benchmarks.scene:main",
                           "render": "render.bench_frame:main",
@@ -341,7 +342,7 @@ def test_registry_lists_commands_and_benchmarks():
     sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == {"simulate", "bench", "fit", "render", "view"}
     bench = next(a for a in sub.choices["bench"]._actions if a.dest == "what")
-    assert set(bench.choices) == {"water", "caustics", "inverse", "scene", "render", "design"}
+    assert set(bench.choices) == {"water", "caustics", "renou", "inverse", "scene", "render", "design"}
 
 
 def test_broken_plugin_does_not_break_the_others(monkeypatch, capsys):

@@ -185,7 +185,8 @@ RENOU_N, RENOU_R, RENOU_TARGET_S = 512, 1536, 1 / 60
 
 def renou_frame(repeats: int = 21) -> dict:
     """Renou's size: one frame of 512² water (one `simulate` step) → 1536² floor map (`box`),
-    float32, one jit; median seconds per frame (compile apart) and per floor map alone.
+    float32, one jit; median seconds per frame (compile apart) and per floor map alone, in
+    this process as its allocator stands (`host_memory`).
 
     The water carries three droplets' rings (60 steps), so footprints are not flat.
     """
@@ -216,6 +217,64 @@ def renou_frame(repeats: int = 21) -> dict:
     return dict(n=n, r=r, repeats=repeats, frame_s=frame_s, map_s=statistics.median(times["map"]),
                 frames_per_s=1.0 / frame_s, target_s=RENOU_TARGET_S,
                 compile_frame_s=compile_s["frame"])
+
+
+def _renou_in_child(keep_freed_memory: bool, repeats: int) -> dict:
+    """`renou_frame` in a fresh Python process, with glibc's allocator kept as a process
+    starts (`keep_freed_memory=False`) or set by `host_memory.keep_freed_memory`."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from jaxcaustics import host_memory
+
+    code = ("import json, sys; from jaxcaustics import host_memory; "
+            "from jaxcaustics.benchmarks.caustics import renou_frame; "
+            f"kept = host_memory.keep_freed_memory() if {keep_freed_memory} else False; "
+            f"print(json.dumps(dict(renou_frame({repeats}), host_memory_kept=kept)))")
+    env = dict(os.environ)
+    env.pop(host_memory.OPT_OUT, None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def renou_side_by_side(rounds: int = 2, repeats: int = 11) -> dict:
+    """`renou_frame` with glibc's default allocator and with freed memory kept
+    (`host_memory`), each in fresh processes, alternating `rounds` times; the best median
+    per setting, and the ratio default / kept of the maps' times."""
+    runs = {"default": [], "kept": []}
+    for _ in range(rounds):
+        for name in runs:
+            runs[name].append(_renou_in_child(name == "kept", repeats))
+    best = {name: min(rs, key=lambda d: d["map_s"]) for name, rs in runs.items()}
+    return dict(best["kept"], default_allocator=best["default"],
+                map_s_by_run={name: [d["map_s"] for d in rs] for name, rs in runs.items()},
+                default_over_kept=best["default"]["map_s"] / best["kept"]["map_s"])
+
+
+def _report_renou(renou: dict) -> dict:
+    """Print `renou_side_by_side`'s result (one line); returns it."""
+    import os
+
+    base = renou["default_allocator"]
+    print(f"\nRenou's size ({renou['n']}² water + 1 step → {renou['r']}² map, box), freed memory kept "
+          f"(host_memory): {1e3 * renou['frame_s']:.1f} ms per frame ({renou['frames_per_s']:.0f} frames/s; "
+          f"map alone {1e3 * renou['map_s']:.1f} ms; target {1e3 * RENOU_TARGET_S:.1f} ms); glibc's "
+          f"default allocator {1e3 * base['frame_s']:.1f} / {1e3 * base['map_s']:.1f} ms "
+          f"(map ×{renou['default_over_kept']:.2f}); load average {os.getloadavg()[0]:.1f}", flush=True)
+    return renou
+
+
+def renou_main(args) -> int:
+    """`jaxcaustics bench renou`: `renou_side_by_side` alone; writes `<out>/renou.json`."""
+    out = Path(getattr(args, "out", None) or ".")
+    out.mkdir(parents=True, exist_ok=True)
+    quick = bool(getattr(args, "quick", False))
+    renou = _report_renou(renou_side_by_side(rounds=1 if quick else 2, repeats=3 if quick else 11))
+    write_json(out / "renou.json", dict(renou, quick=quick), indent=1)
+    print(f"wrote {out / 'renou.json'}")
+    return 0
 
 
 def main(args) -> int:
@@ -329,15 +388,7 @@ def main(args) -> int:
         if r["default"] and r["method"] == caustics.METHODS[0]:
             print(f"  N={r['n']:4d} R={r['r']:5d}: time ×{r['front_time_ratio']:.2f}, error ×{r['front_error_ratio']:.2f}"
                   f"{'  (on the front)' if r['pareto'] else ''}")
-    renou = None
-    if not quick:
-        import os
-
-        renou = renou_frame()
-        print(f"\nRenou's size ({renou['n']}² water + 1 step → {renou['r']}² map, box): "
-              f"{1e3 * renou['frame_s']:.1f} ms per frame ({renou['frames_per_s']:.0f} frames/s; "
-              f"map alone {1e3 * renou['map_s']:.1f} ms; target {1e3 * RENOU_TARGET_S:.1f} ms), "
-              f"load average {os.getloadavg()[0]:.1f}", flush=True)
+    renou = None if quick else _report_renou(renou_side_by_side())
     result = dict(
         quick=quick, sizes_n=list(ns), sizes_r=list(rs), renou=renou,
         reference=dict(resolution=r_ref, photons_per_pixel=photons, seeds=list(SEEDS),
