@@ -329,3 +329,31 @@ def test_as_float_array_converts_traced_tuples_and_integers():
     assert jnp.issubdtype(ints.dtype, jnp.floating)
     with pytest.raises(ValueError, match=r"h must satisfy \|h\| <= 3.40282e\+38 \(the float32 range\)"):
         as_float_array("h", np.array([1e39]), dtype=jnp.float32)
+
+
+@pytest.mark.parametrize("where", [0, 7, -1])
+def test_as_float_array_value_checks_find_every_kind_of_bad_value(where):
+    """The value checks read the extremes (NaN propagates through max and min): a NaN, an
+    Inf, a too large value of either sign is found wherever it sits; with `finite=False` the
+    bound applies to the finite values only; unsigned and boolean arrays pass."""
+    from jaxcaustics._checks import as_float_array
+
+    def with_value(v):
+        a = np.zeros(16, np.float32)
+        a[where] = v
+        return a
+
+    for v, count in ((np.nan, 1), (np.inf, 1), (-np.inf, 1)):
+        with pytest.raises(ValueError, match=f"h must be finite, found {count} NaN/Inf values"):
+            as_float_array("h", jnp.asarray(with_value(v)))
+    for v in (5.0, -5.0):
+        with pytest.raises(ValueError, match=r"h must satisfy \|h\| <= 4, got 5"):
+            as_float_array("h", with_value(v), max_abs=4.0)
+    ok = with_value(np.nan)
+    ok[where - 1] = -3.0
+    assert as_float_array("h", ok, finite=False, max_abs=4.0).shape == (16,)
+    ok[where - 1] = -5.0
+    with pytest.raises(ValueError, match=r"got 5"):
+        as_float_array("h", ok, finite=False, max_abs=4.0)
+    assert float(as_float_array("h", np.array([0, 200], np.uint8), max_abs=255.0)[1]) == 200.0
+    assert float(as_float_array("h", np.array([True, False]), max_abs=1.0)[0]) == 1.0
