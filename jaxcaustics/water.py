@@ -305,14 +305,21 @@ def drop_profile(n: int, center, radius, strength, dtype=jnp.float32) -> jnp.nda
     return jnp.where(u < 0.25 * jnp.pi**2, strength * (c * c), 0.0)
 
 
-def _cos_sqrt(u):
+def _cos_sqrt(u, slope: bool = False):
     """`cos(√u)` for `u ∈ [0, π²/4]`: Taylor series in `u` (Horner), truncated below the
-    dtype's round-off (8 terms for float32, 12 for float64: the next term is < 1e-10, 1e-19)."""
+    dtype's round-off (8 terms for float32, 12 for float64: the next term is < 1e-10, 1e-19);
+    with `slope`, also its derivative in `u` (the series' own derivative)."""
     terms = 12 if u.dtype.itemsize >= 8 else 8
-    acc = jnp.full_like(u, (-1) ** (terms - 1) / math.factorial(2 * terms - 2))
+    coef = [(-1) ** k / math.factorial(2 * k) for k in range(terms)]
+    acc = jnp.full_like(u, coef[-1])
     for k in range(terms - 2, -1, -1):
-        acc = acc * u + (-1) ** k / math.factorial(2 * k)
-    return acc
+        acc = acc * u + coef[k]
+    if not slope:
+        return acc
+    d = jnp.full_like(u, (terms - 1) * coef[-1])
+    for k in range(terms - 2, 0, -1):
+        d = d * u + k * coef[k]
+    return acc, d
 
 
 def add_drop(state: WaterState, center, radius, strength) -> WaterState:
@@ -426,6 +433,61 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
         return acc + profile(c, r, s * w), None
 
     return jax.lax.scan(one, jnp.zeros((n, n), dtype), (center, radius, strength, falls))[0]
+
+
+PULLBACK_WINDOW_FRACTION = 4
+"""`_drops_pullback` reads each drop's `(N/4)²` window of the grid where every drop fits
+(radius ≤ (N/4 − 2) cells: 0.23 world units at 128²), the whole grid otherwise."""
+
+
+def _drops_pullback(n, when, t, center, radius, strength, ct, dtype):
+    """The pullback of `_drops_at` in closed form: the cotangents `(center (M, 2), radius (M,),
+    strength (M,))` of the fields added at step `t`, from their cotangent `ct` `(n, n)`.
+
+    With `P = s·c(u)²` inside the drop (`u = (π d/2r)² < π²/4`, `c(u) = cos √u`) and `A = ct ·
+    ∂P/∂u = ct · 2 s c c'`: `d s = Σ ct c²`, `d center = −(π²/2r²) Σ A (x − center)`,
+    `d r = −(2/r) Σ A u`: four sums per drop, over the window of the grid around each drop
+    where they all fit (`PULLBACK_WINDOW_FRACTION`; a `lax.cond`), else over the grid. The
+    pullback of `_drops_at`'s scan (JAX's transposes of the recomputed profiles, over the whole
+    grid) took 0.17–0.2 ms for 3 drops at 128², 2.5–3.5× the profiles' forward run."""
+    size = n // PULLBACK_WINDOW_FRACTION
+    if size < 16:
+        return _drops_pullback_in(n, n, when, t, center, radius, strength, ct, dtype)
+    # A window of `size` cells holds a drop spanning 2r/h + 1 cells from any offset.
+    fits = jnp.all(2.0 * radius / grid.spacing(n) + 2.0 <= size)
+    return jax.lax.cond(
+        fits,
+        lambda *a: _drops_pullback_in(n, size, *a, dtype),
+        lambda *a: _drops_pullback_in(n, n, *a, dtype),
+        when, t, center, radius, strength, ct,
+    )
+
+
+def _drops_pullback_in(n, size: int, when, t, center, radius, strength, ct, dtype):
+    """`_drops_pullback` over each drop's `(size, size)` window of the grid (clamped onto it,
+    starting at the first cell its disk can reach; `size = n`: the whole grid)."""
+    falls = (when == t).astype(dtype)
+    h = grid.spacing(n)
+    coords = grid.cell_centers(n, dtype)
+    c = center.astype(dtype)
+    r = radius.astype(dtype)
+    s = strength.astype(dtype) * falls
+    first = lambda x: jnp.clip(jnp.floor((x - r + 1.0) / h - 0.5), 0, n - size).astype(jnp.int32)  # noqa: E731
+    i0, j0 = first(c[:, 1]), first(c[:, 0])
+    window = jnp.arange(size)
+    g = jax.vmap(lambda i, j: jax.lax.dynamic_slice(ct.astype(dtype), (i, j), (size, size)))(i0, j0)
+    dx = coords[j0[:, None] + window][:, None, :] - c[:, 0, None, None]  # (M, 1, size)
+    dz = coords[i0[:, None] + window][:, :, None] - c[:, 1, None, None]  # (M, size, 1)
+    top = 0.25 * jnp.pi**2
+    u = top * (dx * dx + dz * dz) / (r * r)[:, None, None]
+    cu, slope = _cos_sqrt(jnp.minimum(u, top), slope=True)
+    g = jnp.where(u < top, g, 0.0)
+    a = g * (2.0 * s)[:, None, None] * (cu * slope)
+    sums = lambda v: jnp.sum(v, axis=(1, 2))  # noqa: E731
+    d_center = jnp.stack([sums(a * dx), sums(a * dz)], -1) * (-2.0 * top / (r * r))[:, None]
+    d_radius = sums(a * u) * (-2.0 / r)
+    d_strength = sums(g * (cu * cu)) * falls
+    return d_center.astype(center.dtype), d_radius.astype(radius.dtype), d_strength.astype(strength.dtype)
 
 
 # --------------------------------------------------------------------------------------------

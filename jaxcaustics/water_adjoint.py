@@ -33,6 +33,7 @@ How it is wired (so that every transformation keeps working: `jvp`/`jacfwd`, `gr
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox.internal as eqxi
 import jax
@@ -150,10 +151,7 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
             qp, q = water_kernel._from_levels(levels)
             dbar = q - lam * qp
 
-            def profiles(c, r, s):
-                return water._drops_at(n, when, t, c, r, s, dtype)
-
-            g = jax.vjp(profiles, center, radius, strength)[1](dbar.astype(dtype))
+            g = water._drops_pullback(n, when, t, center, radius, strength, dbar, dtype)
             return jax.tree_util.tree_map(jnp.add, acc, g)
 
         return jax.lax.cond(jnp.any(when == t), pull, lambda acc: acc, acc)
@@ -221,14 +219,34 @@ def _retreat(qp, q, acc, k, lam, boundary, steps: int, t_top, when, read):
         falls = jnp.any((when >= t_hi - fuse) & (when < t_hi))
         return jax.lax.cond(falls, lambda cc: singles(cc, t_hi, fuse), fast, cc)
 
-    chunks, rest = divmod(steps, fuse)
-    cc, t = (c, acc), jnp.asarray(t_top, jnp.int32)
-    # Step indices are carried, not scanned over as arrays: nothing grows with `steps`.
-    if chunks:
+    def run(cc, t, count):  # `count` chunks; without conditionals where no drop fell
         def body(ct, _):
             return (chunk(ct[0], ct[1]), ct[1] - fuse), None
 
-        cc, t = jax.lax.scan(body, (cc, t), None, length=chunks)[0]
+        def per_chunk(ct):
+            return jax.lax.scan(body, ct, None, length=count)[0]
+
+        def fused(ct):
+            (c, acc), t = ct
+            c, t = water_kernel._fused_chunks((c, t), count, fuse, -1, steps_fn)
+            return (c, acc), t
+
+        if when is None:
+            return fused((cc, t))
+        falls = jnp.any((when >= t - count * fuse) & (when < t))
+        return jax.lax.cond(falls, per_chunk, fused, (cc, t))
+
+    steps_fn = functools.partial(water_kernel._levels_steps, k=k, lam=lam, boundary=boundary)
+    chunks, rest = divmod(steps, fuse)
+    cc, t = (c, acc), jnp.asarray(t_top, jnp.int32)
+    # Step indices are carried, not scanned over as arrays: nothing grows with `steps`.
+    # Blocks of √chunks chunks: one conditional per block (`water_kernel._fused_chunks`).
+    if chunks:
+        block = max(1, math.isqrt(chunks))
+        n_blocks, tail = divmod(chunks, block)
+        cc, t = jax.lax.scan(lambda ct, _: (run(*ct, block), None), (cc, t), None, length=n_blocks)[0]
+        if tail:
+            cc, t = run(cc, t, tail)
     if rest:
         cc = singles(cc, t, rest)
     c, acc = cc

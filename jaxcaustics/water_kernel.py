@@ -169,6 +169,20 @@ def _chunk(c):
     return _FUSE if len(c) == 3 else _FUSE_UNPACKED
 
 
+def _fused_chunks(ct, count: int, fuse: int, direction: int, steps_fn):
+    """`count` chunks of `fuse` fused updates of the carry `c` of `ct = (c, t)`, no
+    conditionals (a block of chunks where no drop falls); the step index `t` moves by
+    `direction · count · fuse`. `steps_fn(c, count=…)` is `_levels_steps` with its
+    coefficients bound.
+
+    One `lax.cond` per block of chunks instead of one per chunk: each conditional copies the
+    carry (three `(N + 2, N + 1)` levels), which at 128² × 60 steps cost the forward run with
+    drops ~0.15 ms of 0.5 ms and its adjoint ~0.25 ms."""
+    c, t = ct
+    c = jax.lax.scan(lambda c, _: (steps_fn(c, count=fuse), None), c, None, length=count)[0]
+    return c, t + direction * count * fuse
+
+
 def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     """`steps` updates of a `_to_levels` carry from step index `t0`, adding scheduled fields;
     checkpointed in blocks.
@@ -177,7 +191,9 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     update `t` the field is added to both levels when `any(when == t)` (the drops' profiles; the
     tangent run passes their tangents), which leaves `v = h − h_prev` unchanged.
     Updates run in fused chunks of `_chunk(c)` steps; a chunk with a drop falling at any of its
-    steps takes single steps instead (`lax.cond`). Under plain autodiff (only the `k`, `λ`
+    steps takes single steps instead (`lax.cond`), and a block of chunks (the checkpointed
+    blocks below) where no drop falls runs without the chunks' conditionals
+    (`_fused_chunks`). Under plain autodiff (only the `k`, `λ`
     cotangents use it, see `water_adjoint`) memory is `O(sqrt(steps))` states: the outer scan
     stores one state per block (the two levels, not the scratch) and each block's inner chunks
     are recomputed on the way back.
@@ -185,6 +201,7 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
     if steps == 0:
         return c
     fuse = _chunk(c)
+    steps_fn = functools.partial(_levels_steps, k=k, lam=lam, boundary=boundary)
 
     def drop_in(c, t):
         if when is None:
@@ -228,7 +245,14 @@ def _advance_levels(c, k, lam, boundary, steps: int, t0, when=None, field=None):
         def body(ct, _):
             return (chunk(ct[0], ct[1]), ct[1] + fuse), None
 
-        c, t = jax.lax.scan(body, (c, t), None, length=count)[0]
+        def per_chunk(ct):
+            return jax.lax.scan(body, ct, None, length=count)[0]
+
+        if when is None:
+            c, t = per_chunk((c, t))
+        else:  # a block with no drop falling runs its chunks without their conditionals
+            falls = jnp.any((when >= t) & (when < t + count * fuse))
+            c, t = jax.lax.cond(falls, per_chunk, lambda ct: _fused_chunks(ct, count, fuse, 1, steps_fn), (c, t))
         return c[:2], t
 
     scratch = c[2:]

@@ -59,14 +59,16 @@ def _simulate_loss(boundary, steps, save_every, start=0):
 ARGS = ("h", "v", "c", "r", "s", "k", "lam")
 
 
-@pytest.mark.parametrize("boundary,save_every,start",
-                         [("reflect", None, 0), ("periodic", 6, 0), ("reflect", 5, 2)])
-def test_adjoint_equals_autodiff(boundary, save_every, start):
+@pytest.mark.parametrize("boundary,save_every,start,steps",
+                         [("reflect", None, 0, STEPS), ("periodic", 6, 0, STEPS), ("reflect", 5, 2, STEPS),
+                          ("reflect", None, 0, 2 * STEPS)])
+def test_adjoint_equals_autodiff(boundary, save_every, start, steps):
     """Reverse mode: the adjoint (state, drops) and checkpointed (k, λ) gradients agree with
     plain autodiff of the same loop to float64 round-off; frames at a fused chunk's edge and
-    inside one, a tail after the last frame, an offset `start`."""
+    inside one, a tail after the last frame, an offset `start`; 40 steps: blocks of chunks
+    where no drop falls (run without conditionals) before and after those where drops do."""
     x = _inputs()
-    f, f_ref = _simulate_loss(boundary, STEPS, save_every, start)
+    f, f_ref = _simulate_loss(boundary, steps, save_every, start)
     args = tuple(x[a] for a in ARGS)
     g = jax.jit(jax.grad(f, argnums=tuple(range(7))))(*args)
     g_ref = jax.jit(jax.grad(f_ref, argnums=tuple(range(7))))(*args)
@@ -153,3 +155,27 @@ def test_adjoint_memory_does_not_grow_with_steps():
     assert short < 64 * state_bytes
     ck_short, ck_long = (_grad_temp_bytes(n, s, wrt_coupling=True) for s in (300, 300_000))
     assert ck_long > ck_short + 10 * state_bytes  # the measure can tell a stored trajectory
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.18, 0.6])
+def test_drop_profile_pullback_in_closed_form(radius):
+    """`water._drops_pullback` (the adjoint's read-out where drops fell) equals JAX's pullback
+    of the profiles, float64: drops in the interior, on a sample, across an edge and a corner,
+    not falling at this step; radii whose drops fit the `(N/4)²` windows (0.05, 0.18 at 64²)
+    and one that does not (0.6: the whole-grid branch)."""
+    from jaxcaustics import water
+
+    n, t = 64, 5
+    h = 2.0 / n
+    center = jnp.asarray([[0.1, -0.2], [-1.0 + 7.5 * h, 0.3], [0.97, 0.0], [-0.99, 0.98], [0.4, 0.4]])
+    when = jnp.asarray([t, t, t, t, t + 1], jnp.int32)
+    r = jnp.full((5,), radius).at[0].set(0.05)
+    s = jnp.asarray([0.03, -0.02, 0.05, 0.01, 0.04])
+    ct = jax.random.normal(jax.random.key(1), (n, n), jnp.float64)
+    want = jax.vjp(lambda c, r, s: water._drops_at(n, when, t, c, r, s, jnp.float64), center, r, s)[1](ct)
+    got = jax.jit(lambda c, r, s, g: water._drops_pullback(n, when, t, c, r, s, g, jnp.float64))(center, r, s, ct)
+    for name, a, b in zip(("center", "radius", "strength"), got, want):
+        scale = float(jnp.max(jnp.abs(b)))
+        assert scale > 0, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * scale, err_msg=name)
+        np.testing.assert_array_equal(np.asarray(a)[4], 0.0)  # the drop not falling at t
