@@ -5,7 +5,7 @@ default thresholds, blocks above a few MiB (and XLA packs all of a program's tem
 one block) are `mmap`ed and unmapped again when freed, so every call faults its pages back in,
 and the kernel zeroes them: at Renou's size (512² water → 1536² floor map) that was two thirds
 of a frame, 29–36 ms against 10.5–14 ms with the memory kept (one process each, same machine
-and inputs; `jaxcaustics bench caustics` measures it side by side). `keep_freed_memory()` raises
+and inputs; `jaxcaustics bench renou` measures it side by side). `keep_freed_memory()` raises
 `M_MMAP_THRESHOLD` to `MMAP_THRESHOLD` (blocks up to 1 GiB come from malloc's heaps) and
 `M_TRIM_THRESHOLD` to its maximum (freed heap memory is not handed back to the kernel), which
 is what allocators such as tcmalloc and jemalloc do by default. The price: the process keeps its

@@ -176,8 +176,8 @@ def _fused_chunks(ct, count: int, fuse: int, direction: int, steps_fn):
     coefficients bound.
 
     One `lax.cond` per block of chunks instead of one per chunk: each conditional copies the
-    carry (three `(N + 2, N + 1)` levels), which at 128² × 60 steps cost the forward run with
-    drops ~0.15 ms of 0.5 ms and its adjoint ~0.25 ms."""
+    carry (the levels), which at 128² × 60 steps cost the forward run with drops ~0.15 ms of
+    0.5 ms and its adjoint ~0.25 ms."""
     c, t = ct
     c = jax.lax.scan(lambda c, _: (steps_fn(c, count=fuse), None), c, None, length=count)[0]
     return c, t + direction * count * fuse

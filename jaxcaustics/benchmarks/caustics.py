@@ -220,8 +220,8 @@ def renou_frame(repeats: int = 21) -> dict:
 
 
 def _renou_in_child(keep_freed_memory: bool, repeats: int) -> dict:
-    """`renou_frame` in a fresh Python process, with glibc's allocator kept as a process
-    starts (`keep_freed_memory=False`) or set by `host_memory.keep_freed_memory`."""
+    """`renou_frame` in a fresh Python process: with glibc's allocator as a process starts
+    (`keep_freed_memory=False`), or after `host_memory.keep_freed_memory()`."""
     import json
     import os
     import subprocess
@@ -229,7 +229,7 @@ def _renou_in_child(keep_freed_memory: bool, repeats: int) -> dict:
 
     from jaxcaustics import host_memory
 
-    code = ("import json, sys; from jaxcaustics import host_memory; "
+    code = ("import json; from jaxcaustics import host_memory; "
             "from jaxcaustics.benchmarks.caustics import renou_frame; "
             f"kept = host_memory.keep_freed_memory() if {keep_freed_memory} else False; "
             f"print(json.dumps(dict(renou_frame({repeats}), host_memory_kept=kept)))")
