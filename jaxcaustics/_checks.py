@@ -174,7 +174,8 @@ def as_float_array(name: str, x, *, shape=None, ndim=None, finite: bool = True,
             if finite and big > limit:
                 raise ValueError(f"{name} must satisfy |{name}| <= {limit:g} (the {jnp.dtype(dtype).name} "
                                  f"range), got {big:g}")
-    out = jnp.asarray(x, dtype)
+    # (An array already of `dtype` is passed through: `jnp.asarray` would dispatch a conversion.)
+    out = x if isinstance(x, jax.Array) and x.dtype == dtype else jnp.asarray(x, dtype)
     if ndim is not None and out.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {out.shape}")
     if shape is not None:

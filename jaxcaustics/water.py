@@ -524,6 +524,8 @@ def _check_start(start):
     c = concrete(start)
     if c is not None and c < 0:
         raise ValueError(f"start must be a scalar integer >= 0, got {int(c)}")
+    if c is not None and not isinstance(start, jax.Array):  # (no eager device op per call)
+        return np.int32(c)
     return jnp.asarray(start, jnp.int32)
 
 
