@@ -449,7 +449,8 @@ def _drops_pullback(n, when, t, center, radius, strength, ct, dtype):
     `d r = −(2/r) Σ A u`: four sums per drop, over the window of the grid around each drop
     where they all fit (`PULLBACK_WINDOW_FRACTION`; a `lax.cond`), else over the grid. The
     pullback of `_drops_at`'s scan (JAX's transposes of the recomputed profiles, over the whole
-    grid) took 0.17–0.2 ms for 3 drops at 128², 2.5–3.5× the profiles' forward run."""
+    grid) took 2.5–3× the profiles' forward run; this about 1.3× (3 drops at 128², minima in
+    one process: 0.12 against 0.27 ms, the forward 0.09 ms)."""
     size = n // PULLBACK_WINDOW_FRACTION
     if size < 16:
         return _drops_pullback_in(n, n, when, t, center, radius, strength, ct, dtype)
