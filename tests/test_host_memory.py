@@ -8,6 +8,7 @@ memory stayed in the process after `free`.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import platform
@@ -19,6 +20,7 @@ import pytest
 from jaxcaustics import host_memory
 
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+MALLINFO2 = GLIBC and hasattr(ctypes.CDLL("libc.so.6"), "mallinfo2")  # glibc >= 2.33
 
 PROBE = r"""
 import ctypes, json, sys
@@ -50,14 +52,16 @@ print(json.dumps(dict(
 
 
 def _probe(mode: str, **env):
-    environ = {k: v for k, v in os.environ.items() if k != host_memory.OPT_OUT}
+    # (glibc's own MALLOC_* / GLIBC_TUNABLES settings would change the defaults under test.)
+    environ = {k: v for k, v in os.environ.items()
+               if k != host_memory.OPT_OUT and not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
     environ.update(env)
     out = subprocess.run([sys.executable, "-c", PROBE, mode], env=environ, capture_output=True,
                          text=True, timeout=120, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(not GLIBC, reason="glibc's malloc thresholds (other C libraries: nothing to set)")
+@pytest.mark.skipif(not MALLINFO2, reason="glibc >= 2.33's malloc and mallinfo2 (other C libraries: nothing to set)")
 def test_glibc_keeps_a_freed_64_mib_block_only_when_asked():
     size = 64 << 20
     default = _probe("default")
