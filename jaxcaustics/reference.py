@@ -230,18 +230,26 @@ def _jitter_margin(m: int, dtype) -> float:
     return min(0.01, 8.0 * float(jnp.finfo(dtype).eps) * m)
 
 
-def _batch_entry_points(key, b, batch: int, m: int, dtype):
+def _batch_starts(nb: int, batch: int, m: int):
+    """First stratum `(row, column)` of each of the `nb` chunks, int32 `(nb,)` each:
+    `divmod(b·batch, m)`, in int64 on the host (`b·batch` reaches `m² ≥ 2³¹` for large photon
+    counts, which int32 indices on the device cannot hold)."""
+    first = np.arange(nb, dtype=np.int64) * batch
+    return (first // m).astype(np.int32), (first % m).astype(np.int32)
+
+
+def _batch_entry_points(key, b, row0, col0, batch: int, m: int, dtype):
     """Entry points of chunk `b`: photons `b·batch … b·batch + batch − 1` of the `m × m` strata
-    (row-major: stratum row along z), their validity mask."""
-    idx_dtype = jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
-    k = b.astype(idx_dtype) * batch + jnp.arange(batch, dtype=idx_dtype)
-    row, col = k // m, k % m
+    (row-major: stratum row along z), starting at stratum `(row0, col0)` (`_batch_starts`),
+    their validity mask. Indices stay below `m + batch` (int32 for any `m < 2³⁰`)."""
+    i = col0 + jnp.arange(batch, dtype=jnp.int32)
+    row, col = row0 + i // m, i % m
     d = _jitter_margin(m, dtype)
     u = jax.random.uniform(jax.random.fold_in(key, b), (2, batch), dtype, d, 1.0 - d)
     cell = 2.0 / m
     x0 = -1.0 + (col.astype(dtype) + u[0]) * cell
     z0 = -1.0 + (row.astype(dtype) + u[1]) * cell
-    return x0, z0, k < m * m
+    return x0, z0, row < m
 
 
 def entry_points(resolution: int, photons_per_pixel: int = 64, seed: int = 0, dtype=None):
@@ -254,8 +262,8 @@ def entry_points(resolution: int, photons_per_pixel: int = 64, seed: int = 0, dt
     nb = -(-m * m // BATCH)
     batch = min(BATCH, m * m)
     xs, zs = [], []
-    for b in range(nb):
-        x0, z0, valid = _batch_entry_points(key, jnp.asarray(b), batch, m, dtype)
+    for b, (row0, col0) in enumerate(zip(*_batch_starts(nb, batch, m))):
+        x0, z0, valid = _batch_entry_points(key, jnp.asarray(b), row0, col0, batch, m, dtype)
         xs.append(x0[valid])
         zs.append(z0[valid])
     return jnp.concatenate(xs), jnp.concatenate(zs)
@@ -270,8 +278,9 @@ def _floor_caustics(surface, l, iors, depth, key, *, resolution, side, fresnel, 
     nb = -(-m * m // BATCH)
     batch = min(BATCH, m * m)
 
-    def body(hist, b):
-        x0, z0, valid = _batch_entry_points(key, b, batch, m, dtype)
+    def body(hist, xs):
+        b, row0, col0 = xs
+        x0, z0, valid = _batch_entry_points(key, b, row0, col0, batch, m, dtype)
         xf, zf, w = _trace(surface, x0, z0, l, iors, depth, fresnel, march, newton)
         j = jnp.floor((xf + 1.0) * (0.5 * r))
         i = jnp.floor((zf + 1.0) * (0.5 * r))
@@ -281,7 +290,8 @@ def _floor_caustics(surface, l, iors, depth, key, *, resolution, side, fresnel, 
         hist = hist.at[flat.ravel()].add(jnp.where(inside, w, 0.0).ravel())
         return hist, None
 
-    hist = jax.lax.scan(body, jnp.zeros((c * r * r,), dtype), jnp.arange(nb))[0]
+    xs = (jnp.arange(nb), *map(jnp.asarray, _batch_starts(nb, batch, m)))
+    hist = jax.lax.scan(body, jnp.zeros((c * r * r,), dtype), xs)[0]
     out = hist.reshape(c, r, r) / (side * side)
     return jnp.moveaxis(out, 0, -1)
 

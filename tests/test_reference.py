@@ -142,6 +142,27 @@ def test_flux_conserved_centred_bump():
     assert expected < 1
 
 
+def test_photon_strata_past_two_to_the_31():
+    """Chunks of a photon grid with more than 2³¹ strata (R = 256 with 65 536 photons per
+    pixel: m = 65 536, m² = 2³²) start where int64 arithmetic says, and their strata are the
+    row-major ones: the chunk indices never overflow int32 (they did, in float32 mode)."""
+    m, batch = 65536, ref.BATCH
+    nb = -(-m * m // batch)
+    rows, cols = ref._batch_starts(nb, batch, m)
+    first = np.arange(nb, dtype=np.int64) * batch
+    np.testing.assert_array_equal(rows.astype(np.int64) * m + cols, first)
+    assert rows.dtype == cols.dtype == np.int32
+    key = jax.random.PRNGKey(0)
+    for b in (0, nb // 2 + 1, nb - 1):  # the middle one starts mid-row
+        f = jax.jit(lambda k, b, r0, c0: ref._batch_entry_points(k, b, r0, c0, batch, m, jnp.float32))
+        x0, z0, valid = (np.asarray(v) for v in f(key, b, rows[b], cols[b]))
+        k = first[b] + np.arange(batch)
+        np.testing.assert_array_equal(valid, k < m * m)
+        cell = 2.0 / m
+        np.testing.assert_array_equal(np.floor((x0 + 1.0) / cell)[valid], (k % m)[valid])
+        np.testing.assert_array_equal(np.floor((z0 + 1.0) / cell)[valid], (k // m)[valid])
+
+
 # --------------------------------------------------------------------------------------------
 # accuracy
 
