@@ -21,8 +21,8 @@ subtracted in quadrature in `caustic_error_denoised`). Reference maps are cached
 The error order with `N` at fixed `R` (`log(e(N₁)/e(N₂)) / log(N₂/N₁)` between successive
 `N`, default samples) is printed per method and `R`, for the smooth (fold-free analytic)
 surfaces `SMOOTH` and for the whole suite, from the denoised errors; `caustics.json` holds it
-under `orders`. A reduced run (fewer sizes, fewer photons) is `args.sizes_n`, `args.sizes_r`,
-`args.photons` (attributes of `args`, for calls from Python).
+under `orders`. A reduced run (fewer sizes, fewer photons, some surfaces) is `args.sizes_n`,
+`args.sizes_r`, `args.photons`, `args.surfaces` (attributes of `args`, for calls from Python).
 
 The plot `<out>/caustics.png` (matplotlib) shows time against caustic error, log-log, one dot
 per configuration (colour by method and samples, with a legend), the Pareto front joined by a
@@ -296,7 +296,12 @@ def main(args) -> int:
     r_ref = max(rs)
     started = time.perf_counter()
 
-    suite = _suite(max(ns))
+    full = _suite(max(ns))
+    names = tuple(getattr(args, "surfaces", None) or full)
+    unknown = sorted(set(names) - set(full))
+    if unknown:
+        raise ValueError(f"surfaces must name surfaces of the suite {sorted(full)}, got {unknown}")
+    suite = {name: full[name] for name in names}
     print(f"reference: {len(suite)} surfaces at R={r_ref}, {len(SEEDS)} seeds × {photons} photons/pixel", flush=True)
     ref = _reference(suite, r_ref, photons, out / "caustics_reference", n_fine=max(ns))
     ref_noise = {}
@@ -306,6 +311,7 @@ def main(args) -> int:
             np.linalg.norm(_box(nz, f)) / np.linalg.norm(_box(m, f) - 1) for m, nz in ref.values()
         ]))
     heights = {n: {name: jnp.asarray(s.sample(n), jnp.float32) for name, s in suite.items()} for n in ns}
+    timed = {n: jnp.asarray(full["sines_fold"].sample(n), jnp.float32) for n in ns}
 
     rows = []
     methods = caustics.METHODS
@@ -322,7 +328,7 @@ def main(args) -> int:
                 for s, is_default, refine in options:
                     kw = dict(resolution=r, samples=s, method=method, refine=refine)
                     fwd = jax.jit(lambda h, kw=kw: caustics.floor_caustics(h, **kw))
-                    h0 = heights[n]["sines_fold"]
+                    h0 = timed[n]  # (the suite's folded standing waves, whatever `surfaces`)
                     c_fwd = _compile(fwd, h0)
                     t_fwd, reps = _timeit(fwd, h0, budget)
                     label = "refine=2" if refine > 1 else f"S={'default' if s == s0 else '2×default'}"
