@@ -37,3 +37,14 @@ def test_orders_subtract_the_reference_noise_in_quadrature():
             for n in (64, 128)]
     (o,) = bench._orders(rows, (64, 128), (256,))
     assert o["smooth"] == pytest.approx(2.0) and o["suite"] == pytest.approx(2.0)
+
+
+def test_surfaces_must_name_the_suite(tmp_path):
+    """`args.surfaces` picks surfaces of the suite; an unknown name is refused, naming the
+    argument and the choices, before any reference is traced."""
+    import types
+
+    args = types.SimpleNamespace(quick=True, out=str(tmp_path), surfaces=("bump", "no_such_surface"))
+    with pytest.raises(ValueError, match=r"surfaces must name surfaces of the suite .*'bump'.*no_such_surface"):
+        bench.main(args)
+    assert not (tmp_path / "caustics_reference").exists()
