@@ -238,6 +238,14 @@ def _batch_starts(nb: int, batch: int, m: int):
     return (first // m).astype(np.int32), (first % m).astype(np.int32)
 
 
+def _chunks(m: int):
+    """The chunks of an `m × m` stratum grid: `(batch, xs)`, the photons per chunk and the
+    scanned inputs `(b, row0, col0)` of `_batch_entry_points` (int32 `(nb,)` each)."""
+    nb = -(-m * m // BATCH)
+    batch = min(BATCH, m * m)
+    return batch, (jnp.arange(nb), *map(jnp.asarray, _batch_starts(nb, batch, m)))
+
+
 def _batch_entry_points(key, b, row0, col0, batch: int, m: int, dtype):
     """Entry points of chunk `b`: photons `b·batch … b·batch + batch − 1` of the `m × m` strata
     (row-major: stratum row along z), starting at stratum `(row0, col0)` (`_batch_starts`),
@@ -259,11 +267,10 @@ def entry_points(resolution: int, photons_per_pixel: int = 64, seed: int = 0, dt
     s = _side(photons_per_pixel)
     m = int(resolution) * s
     key = jax.random.PRNGKey(seed)
-    nb = -(-m * m // BATCH)
-    batch = min(BATCH, m * m)
+    batch, chunks = _chunks(m)
     xs, zs = [], []
-    for b, (row0, col0) in enumerate(zip(*_batch_starts(nb, batch, m))):
-        x0, z0, valid = _batch_entry_points(key, jnp.asarray(b), row0, col0, batch, m, dtype)
+    for b, row0, col0 in zip(*chunks):
+        x0, z0, valid = _batch_entry_points(key, b, row0, col0, batch, m, dtype)
         xs.append(x0[valid])
         zs.append(z0[valid])
     return jnp.concatenate(xs), jnp.concatenate(zs)
@@ -275,12 +282,10 @@ def _floor_caustics(surface, l, iors, depth, key, *, resolution, side, fresnel, 
     m = r * side
     dtype = l.dtype
     c = iors.shape[0]
-    nb = -(-m * m // BATCH)
-    batch = min(BATCH, m * m)
+    batch, chunks = _chunks(m)
 
-    def body(hist, xs):
-        b, row0, col0 = xs
-        x0, z0, valid = _batch_entry_points(key, b, row0, col0, batch, m, dtype)
+    def body(hist, chunk):
+        x0, z0, valid = _batch_entry_points(key, *chunk, batch, m, dtype)
         xf, zf, w = _trace(surface, x0, z0, l, iors, depth, fresnel, march, newton)
         j = jnp.floor((xf + 1.0) * (0.5 * r))
         i = jnp.floor((zf + 1.0) * (0.5 * r))
@@ -290,8 +295,7 @@ def _floor_caustics(surface, l, iors, depth, key, *, resolution, side, fresnel, 
         hist = hist.at[flat.ravel()].add(jnp.where(inside, w, 0.0).ravel())
         return hist, None
 
-    xs = (jnp.arange(nb), *map(jnp.asarray, _batch_starts(nb, batch, m)))
-    hist = jax.lax.scan(body, jnp.zeros((c * r * r,), dtype), xs)[0]
+    hist = jax.lax.scan(body, jnp.zeros((c * r * r,), dtype), chunks)[0]
     out = hist.reshape(c, r, r) / (side * side)
     return jnp.moveaxis(out, 0, -1)
 

@@ -58,11 +58,10 @@ def _histogram(surface, scene, light, ior, key, *, resolution, side, fresnel, ma
     m = r * side
     k = scene.n_receivers
     frame = light_frame(light, ior)
-    nb = -(-m * m // _ref.BATCH)
-    batch = min(_ref.BATCH, m * m)
+    batch, chunks = _ref._chunks(m)
 
-    def body(hist, b):
-        x0, z0, valid = _ref._batch_entry_points(key, b, batch, m, light.dtype)
+    def body(hist, chunk):
+        x0, z0, valid = _ref._batch_entry_points(key, *chunk, batch, m, light.dtype)
         receiver, u, v, w = _trace(surface, scene, x0, z0, frame, ior, fresnel, march, newton)
         j = jnp.floor((u + 1.0) * (0.5 * r))
         i = jnp.floor((v + 1.0) * (0.5 * r))
@@ -70,7 +69,7 @@ def _histogram(surface, scene, light, ior, key, *, resolution, side, fresnel, ma
         cell = jnp.where(inside, (receiver * r + i) * r + j, 0).astype(jnp.int32)
         return hist.at[cell].add(jnp.where(inside, w, 0.0)), None
 
-    hist = jax.lax.scan(body, jnp.zeros((k * r * r,), light.dtype), jnp.arange(nb))[0]
+    hist = jax.lax.scan(body, jnp.zeros((k * r * r,), light.dtype), chunks)[0]
     return hist.reshape(k, r, r) / (side * side)
 
 
