@@ -51,7 +51,16 @@ from ._checks import (
     check_int,
     check_square_field,
 )
-from .optics import DEFAULT_IOR, check_depth, check_ior, check_light_dir, transmit, unit
+from .optics import (
+    DEFAULT_IOR,
+    check_depth,
+    check_ior,
+    check_light_dir,
+    flat_transmittance,
+    refract_components,
+    transmit,
+    unit,
+)
 from .scene.intersect import horizontal_plane
 from .surface import check_lit_surface, corner_slopes, normal_components
 
@@ -153,6 +162,72 @@ def _corner_rays(h, gx, gz, depth, ior, light, resolution: int, fresnel: bool):
     return px, pz, trans, jnp.where(hits, trans, 0.0), ex, ez
 
 
+def _tie(x):
+    """The weight JAX's `maximum(x, 0)` gives `x`'s cotangent: 1 above 0, ½ at 0, 0 below."""
+    return jnp.where(x > 0, 1.0, jnp.where(x == 0, 0.5, 0.0)).astype(x.dtype)
+
+
+def _rays_cotangent(h, gx, gz, depth, ior, light, resolution: int, fresnel: bool, cts):
+    """The pullback of `_corner_rays` to the corner heights and slopes `(d h, d gx, d gz)`,
+    the optics `(depth, ior, light)` held fixed, in closed form, from the cotangents of
+    `(px, pz, trans, landing, ex, ez)`; elementwise per corner, every factor as JAX's own
+    pullback has it (the clamps' ½ at ties included).
+
+    JAX's pullback of the refraction chain (normal, Snell, Fresnel, floor hit) is correct
+    but XLA CPU splits it into ~30 loops over the corners, one per expensive (divide, square
+    root) value with several users; this has a handful, in the order of the chain:
+    floor hit → Fresnel weight → refracted direction → Snell's cosines → normal → slopes.
+    """
+    c_px, c_pz, c_trans, c_landing, c_ex, c_ez = cts
+    lx, ly, lz = light[0], light[1], light[2]
+    q = 1.0 + gx * gx + gz * gz
+    inv = 1.0 / jnp.sqrt(q)  # as `surface.normal_components`
+    nx, ny, nz = -gx * inv, inv, -gz * inv
+    (tx, ty, tz), cos_i, cos_t = refract_components((lx, ly, lz), (nx, ny, nz), ior)
+    # The floor hit (`scene.intersect.horizontal_plane` from (x, h, z) along t to y = -depth).
+    towards = jnp.where(h > -depth, ty < 0, ty > 0)
+    den = jnp.where(towards, ty, -1.0)
+    s = (-depth - h) / den
+    hits = towards & (s > 0)
+    pixel = grid.spacing(resolution)
+    c_fx, c_fz = c_px / pixel, c_pz / pixel
+    c_s = c_fx * tx + c_fz * tz
+    c_tx, c_tz = c_fx * s, c_fz * s
+    c_ty = jnp.where(towards, -c_s * s / den, 0.0)
+    c_h = -c_s / den - (c_ex * lx + c_ez * lz) / ly
+    # The transmitted weight (`optics.transmit`): `trans`, and `landing` where the ray lands.
+    c_cos_i = c_cos_t = 0.0
+    if fresnel:
+        a = cos_i + ior * cos_t
+        b = ior * cos_i + cos_t
+        rs = (cos_i - ior * cos_t) / a
+        rp = (ior * cos_i - cos_t) / b
+        flat = flat_transmittance(light, ior)
+        weight = (1.0 - 0.5 * (rs * rs + rp * rp)) / flat
+        c_weight = jnp.where(cos_i > 0, (c_trans + jnp.where(hits, c_landing, 0.0)) * _tie(weight), 0.0)
+        # T = 1 − (rs² + rp²)/2: ∂rs/∂cos_i = 2η cos_t / a², ∂rs/∂cos_t = −2η cos_i / a², rp alike.
+        w = (-2.0 * ior / flat) * c_weight * (rs / (a * a) + rp / (b * b))
+        c_cos_i, c_cos_t = cos_t * w, -cos_i * w
+    # t = η l + k n with k = η cos_i − cos_t (`optics.refract_components`).
+    eta = 1.0 / ior
+    k = eta * cos_i - cos_t
+    c_k = c_tx * nx + c_ty * ny + c_tz * nz
+    c_cos_i = c_cos_i + eta * c_k
+    c_cos_t = c_cos_t - c_k
+    # cos_t = √(1 − η²·max(0, 1 − cos_i²)) where no total internal reflection, else 0.
+    sin_t2 = eta * eta * jnp.maximum(0.0, 1.0 - cos_i * cos_i)
+    inside = sin_t2 < 1.0
+    c_sin_t2 = jnp.where(inside, -0.5 * c_cos_t / jnp.where(inside, cos_t, 1.0), 0.0)
+    c_cos_i = c_cos_i - 2.0 * eta * eta * cos_i * _tie(1.0 - cos_i * cos_i) * c_sin_t2
+    # cos_i = −l·n; n = (−gx, 1, −gz)/√q.
+    c_nx = k * c_tx - lx * c_cos_i
+    c_ny = k * c_ty - ly * c_cos_i
+    c_nz = k * c_tz - lz * c_cos_i
+    c_inv = -gx * c_nx + c_ny - gz * c_nz
+    c_q = -0.5 * inv / q * c_inv
+    return c_h, -inv * c_nx + 2.0 * gx * c_q, -inv * c_nz + 2.0 * gz * c_q
+
+
 def _entry_area(ex, ez, resolution: int):
     """Beam cross-section of each cell in pixel areas; back-facing (self-shadowed) cells: none."""
     pixel = grid.spacing(resolution)
@@ -198,7 +273,8 @@ def _fields_cotangent(statics, residuals, cts, needed):
     transpose reads materialised arrays, so XLA recomputes nothing per neighbour): the entry
     points and the entry area's pullback per cell; the entry area's pullback to the corners;
     the pullback of the elementwise per-corner refraction (recomputed inside, fused) from the
-    corner slopes of the forward run; the slopes' stencil."""
+    corner slopes of the forward run, in closed form (`_rays_cotangent`) unless an optics
+    cotangent is needed too; the slopes' stencil."""
     resolution, fresnel = statics
     height, depth, ior, light, valid, slopes = residuals
     ct_px, ct_pz, ct_trans, ct_landing, ct_entry = cts
@@ -216,6 +292,9 @@ def _fields_cotangent(statics, residuals, cts, needed):
     want = tuple(needed[1:])
 
     def rays_ct(slopes, optics, ct):
+        if not any(want):  # (the usual case: gradients in the heights alone)
+            return (_rays_cotangent(*slopes, *optics, resolution, fresnel, ct),)
+
         def rays(s, *wanted):
             it = iter(wanted)
             d, i, l = (next(it) if w else o for w, o in zip(want, optics))

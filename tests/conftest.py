@@ -7,7 +7,7 @@ process intermittently in full runs (`Fatal Python error: Aborted` in
 `JAXCAUSTICS_TEST_CACHE` names a folder for it; the command line's own cache
 (`jaxcaustics.compile_cache`) is opted out here for the same reason.
 
-`JAXCAUSTICS_TEST_TIMES=FILE` appends each test's CPU and wall seconds to FILE (JSON lines), a
+`JAXCAUSTICS_TEST_TIMES=FILE` appends each test's CPU, wall and XLA-compile seconds to FILE (JSON lines), a
 profile of the suite that a loaded machine distorts less than `--durations`.
 
 The suite is compile-bound, so XLA's CPU backend compiles with LLVM's optimisation level 0
@@ -44,6 +44,18 @@ def pytest_configure(config):
         "markers", "alone: a wall-clock bound; runs while the other workers run no test")
 
 
+_COMPILE_SECONDS = [0.0]  # XLA compile time in this process (a profile's "compile_s")
+
+
+def _count_compile(event, seconds, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILE_SECONDS[0] += seconds
+
+
+if os.environ.get("JAXCAUSTICS_TEST_TIMES"):
+    jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
 def _cpu_seconds():
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system
@@ -57,7 +69,7 @@ def pytest_runtest_protocol(item, nextitem):
     ages measure the viewer, not a neighbour compiling on the same 2 cores)."""
     times = os.environ.get("JAXCAUSTICS_TEST_TIMES")
     if times:  # a profile of the suite: each test's CPU time (XLA's threads, subprocesses)
-        cpu, wall = _cpu_seconds(), time.perf_counter()
+        cpu, wall, compile_s = _cpu_seconds(), time.perf_counter(), _COMPILE_SECONDS[0]
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         yield
     else:
@@ -70,6 +82,6 @@ def pytest_runtest_protocol(item, nextitem):
                 fcntl.flock(f, fcntl.LOCK_UN)
     if times:
         row = {"test": item.nodeid, "cpu_s": _cpu_seconds() - cpu,
-               "wall_s": time.perf_counter() - wall}
+               "wall_s": time.perf_counter() - wall, "compile_s": _COMPILE_SECONDS[0] - compile_s}
         with open(times, "a") as f:
             f.write(json.dumps(row) + "\n")

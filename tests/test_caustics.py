@@ -188,6 +188,31 @@ def test_grads_wrt_optics(case):
     check_grads_compiled(f, args, modes=("fwd", "rev"))
 
 
+@pytest.mark.parametrize("amp, light, depth, fresnel", [
+    (0.0, (0.0, -1.0, 0.0), 1.0, True),  # flat water under a vertical sun: the clamps' ties
+    (0.05, (0.3, -1.0, 0.2), 0.7, True),
+    (0.05, (0.3, -1.0, 0.2), 0.7, False),
+    (0.3, (0.1, -1.0, -0.2), 0.05, True),  # a shallow floor: some rays miss it
+])
+def test_closed_form_refraction_pullback_is_jaxs(amp, light, depth, fresnel):
+    """`caustics._rays_cotangent` (the reverse mode of the per-corner refraction in the
+    heights) equals JAX's own pullback of `_corner_rays` to float64 round-off."""
+    from jaxcaustics import surface
+    from jaxcaustics.optics import unit
+
+    n = 24
+    rng = np.random.default_rng(1)
+    slopes = surface.corner_slopes(jnp.asarray(amp * rng.standard_normal((n, n))))
+    optics = (jnp.float64(depth), jnp.float64(1.333), unit(jnp.asarray(light)))
+    cts = tuple(jnp.asarray(rng.standard_normal((n + 1, n + 1))) for _ in range(6))
+    rays = lambda *s: caustics._corner_rays(*s, *optics, 32, fresnel)  # noqa: E731
+    if amp == 0.3:
+        assert np.any(np.asarray(rays(*slopes)[3]) == 0)  # the case has missed hits
+    ours = caustics._rays_cotangent(*slopes, *optics, 32, fresnel, cts)
+    for a, b in zip(ours, jax.vjp(rays, *slopes)[1](cts)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+
+
 def test_differentiated_map_is_the_forward_map_bitwise():
     """The primal of `vjp` and `jvp` (the custom rules' own forward runs) is the plain map, bit
     for bit (float32, folds included)."""
