@@ -4,7 +4,7 @@ set-up can take effect: two host CPU devices in one process
 device holding its half of the batch; and two processes (`jax.distributed` on this host, one
 CPU device each, gloo collectives), the way several hosts run a batch: each process solves
 only its own device's rows, every process receives every fit, equal to the one-process run.
-The least-squares coarse stage (`coarse_solver="lm"`) goes through the batch path too."""
+The least-squares coarse stage (`coarse_solver="lm"`) goes through the batch path too (two devices)."""
 
 import json
 import os
@@ -28,8 +28,6 @@ BATCHES = textwrap.dedent(
     targets = [inv.logo_target(16), 0.5 + rng.uniform(size=(16, 16)),
                inv.logo_target(16, background=0.6)]
     opts = dict(iterations=20, sizes=(16,))
-    # stage 2 as `opts`, on the same 3 targets: its batched program is `sharded`'s
-    lm_opts = dict(iterations=(3, 20), sizes=(8, 16), coarse_solver="lm")
 
     def pool(theta):
         return np.asarray(inv.render_drops(np.asarray(theta), 16, 4, None, inv.Optics(), 16))
@@ -39,11 +37,9 @@ BATCHES = textwrap.dedent(
                     0.5 + rng.uniform(size=(16, 16))]
     dopts = dict(steps=4, starts=2, max_steps=5, reseed=False)  # re-seeding: test_inverse_drops
     sharded = inv.fit_heightfield_batch(targets, **opts)
-    lm = inv.fit_heightfield_batch(targets, **lm_opts)
     dsharded = inv.fit_drops_batch(drop_targets, 1, **dopts)
     report = {"devices": sharded.devices, "shards": sharded.shards, "drop_shards": dsharded.shards,
               "height": [f.height.tolist() for f in sharded.fits],
-              "lm_height": [f.height.tolist() for f in lm.fits],
               "theta": [f.theta.tolist() for f in dsharded.fits],
               "drop_results": [[f.result, f.iterations] for f in dsharded.fits]}
     """
@@ -54,6 +50,11 @@ TWO_DEVICES = "import jax\njax.config.update('jax_enable_x64', True)\n" + BATCHE
     from inverse.batch import held_rows, shard_batch, device_mesh
 
     assert len(jax.devices()) == 2, jax.devices()
+    # the least-squares coarse stage (its rows go through `per_device`, as the droplet fits'
+    # do; the two-process run below covers that path with the droplets alone): stage 2 as
+    # `opts`, on the same 3 targets, so its batched program is `sharded`'s
+    lm_opts = dict(iterations=(3, 20), sizes=(8, 16), coarse_solver="lm")
+    lm = inv.fit_heightfield_batch(targets, **lm_opts)
     single = inv.fit_heightfield_batch(targets, devices=jax.devices()[:1], **opts)
     alone = [inv.fit_heightfield(t, **opts) for t in targets]
     lm_alone = [inv.fit_heightfield(t, **lm_opts) for t in targets]
@@ -178,9 +179,8 @@ def test_batches_across_two_processes(two_devices):
         # every process has every fit (padding dropped), equal to the one-process sharded run
         # (itself equal to the fits one by one); a row solved for the wrong target, or
         # missing from the gather, would differ by ~1e-1
-        assert [len(o[k]) for k in ("height", "lm_height", "theta")] == [3, 3, 3]
+        assert [len(o[k]) for k in ("height", "theta")] == [3, 3]
         assert _most(o["height"], ref["height"]) <= 1e-9 * ref["scale"]
-        assert _most(o["lm_height"], ref["lm_height"]) <= 1e-9 * ref["scale"]
         assert _most(o["theta"], ref["theta"]) <= 1e-9
         assert o["drop_results"] == ref["drop_results"]
     # 3 targets padded to 4: each process solved only the rows of its own device
