@@ -295,14 +295,12 @@ def drop_profile(n: int, center, radius, strength, dtype=jnp.float32) -> jnp.nda
     radius = as_float_array("radius", radius, shape=(), dtype=dtype)
     strength = as_float_array("strength", strength, shape=(), dtype=dtype)
     x, z = grid.mesh(n, dtype)
-    d2 = (x - center[0]) ** 2 + (z - center[1]) ** 2
     # s/2·(1 − cos(π(1 − d/r))) = s/2·(1 + cos(π d/r)) = s·cos²(π d/(2r)) for d < r, with
     # cos(√u), u = (π d/(2r))² ∈ [0, π²/4], as its Taylor series in u: smooth in d² (first and
     # second derivatives right also where the centre sits on a sample) and a vectorised
     # polynomial (XLA CPU's cos ran ~20× slower; drops fall in the time loop).
-    u = (0.25 * jnp.pi**2) * d2 / (radius * radius)
-    c = _cos_sqrt(jnp.minimum(u, 0.25 * jnp.pi**2))
-    return jnp.where(u < 0.25 * jnp.pi**2, strength * (c * c), 0.0)
+    dx, dz = x - center[0], z - center[1]
+    return _profile(dx * dx + dz * dz, radius, strength)
 
 
 def _cos_sqrt(u, slope: bool = False):
@@ -413,7 +411,20 @@ def check_positive_values(name, x) -> None:
 def _drops_at(n, when, t, center, radius, strength, dtype):
     """Sum of the profiles of the drops scheduled at step `t` (`when == t`), `(n, n)`.
 
-    `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units)."""
+    `when` `(M,)` integers, `center` `(M, 2)`, `radius`, `strength` `(M,)` (world units).
+    Each profile is evaluated over its drop's window of the grid where every drop fits
+    (`DROP_WINDOW_FRACTION`; a `lax.cond`), else over the whole grid: a profile is exactly 0
+    outside its disk and each cell adds the drops in the same order, so the field is the
+    whole-grid one up to how XLA contracts the polynomial (≤ 1 ulp of the profile). 3 drops at
+    128² × 60 steps, fresh processes alternated with the whole-grid profiles: the forward run
+    0.59–0.65 → 0.52–0.57 ms with the drops at steps 0, 12, 25; 0.50–0.54 → 0.43–0.45 ms with
+    all at step 0."""
+    return _over_windows(n, center, radius, lambda size: _drops_at_in(n, size, when, t, center, radius,
+                                                                      strength, dtype))
+
+
+def _drops_at_in(n, size: int, when, t, center, radius, strength, dtype):
+    """`_drops_at` over each drop's `(size, size)` window (`size = n`: the whole grid)."""
     falls = (when == t).astype(dtype)
 
     # Accumulated drop by drop in a scan (one compiled body). The vmapped profiles summed over
@@ -425,19 +436,56 @@ def _drops_at(n, when, t, center, radius, strength, dtype):
     # Each profile is rematerialised under autodiff (`jax.checkpoint`): its polynomial's
     # intermediates would otherwise be residuals of every chunk's `lax.cond` in the
     # checkpointed time loop (that doubled the end-to-end autodiff gradient).
-    strength = strength.astype(dtype)
-    profile = jax.checkpoint(lambda c, r, s: drop_profile(n, c, r, s, dtype))
+    i0, j0, dx, dz = _windows(n, size, center, radius, dtype)
+    strength = strength.astype(dtype) * falls
+    r = radius.astype(dtype)
+    profile = jax.checkpoint(lambda dx, dz, r, s: _profile(dx * dx + dz * dz, r, s))
 
     def one(acc, xs):
-        c, r, s, w = xs
-        return acc + profile(c, r, s * w), None
+        i, j, dx, dz, r, s = xs
+        window = jax.lax.dynamic_slice(acc, (i, j), (size, size)) + profile(dx, dz, r, s)
+        return jax.lax.dynamic_update_slice(acc, window, (i, j)), None
 
-    return jax.lax.scan(one, jnp.zeros((n, n), dtype), (center, radius, strength, falls))[0]
+    return jax.lax.scan(one, jnp.zeros((n, n), dtype), (i0, j0, dx, dz, r, strength))[0]
 
 
-PULLBACK_WINDOW_FRACTION = 4
-"""`_drops_pullback` reads each drop's `(N/4)²` window of the grid where every drop fits
-(radius ≤ (N/4 − 2) cells: 0.23 world units at 128²), the whole grid otherwise."""
+def _profile(d2, radius, strength):
+    """`drop_profile` from the squared distances `d2` to the drop's centre."""
+    u = (0.25 * jnp.pi**2) * d2 / (radius * radius)
+    c = _cos_sqrt(jnp.minimum(u, 0.25 * jnp.pi**2))
+    return jnp.where(u < 0.25 * jnp.pi**2, strength * (c * c), 0.0)
+
+
+DROP_WINDOW_FRACTION = 4
+"""`_drops_at` and `_drops_pullback` work on each drop's `(N/4)²` window of the grid where every
+drop fits (radius ≤ (N/4 − 2) cells: 0.23 world units at 128²), the whole grid otherwise."""
+
+
+def _over_windows(n, center, radius, fn):
+    """`fn(size)` with `size` the drops' window side where every drop's disk fits its window
+    (`DROP_WINDOW_FRACTION`; a `lax.cond`), else `fn(n)` (the whole grid)."""
+    size = n // DROP_WINDOW_FRACTION
+    if size < 16:
+        return fn(n)
+    # A window of `size` cells holds a drop spanning 2r/h + 1 cells from any offset.
+    fits = jnp.all(2.0 * radius / grid.spacing(n) + 2.0 <= size)
+    return jax.lax.cond(fits, lambda: fn(size), lambda: fn(n))
+
+
+def _windows(n, size: int, center, radius, dtype):
+    """Each drop's `(size, size)` window of the `(n, n)` grid, clamped onto it and starting at
+    the first cell its disk can reach: first row and column `(M,)` int32 and the offsets of the
+    window's cells from the centre, `dx` `(M, 1, size)` and `dz` `(M, size, 1)`."""
+    h = grid.spacing(n)
+    coords = grid.cell_centers(n, dtype)
+    c = center.astype(dtype)
+    r = radius.astype(dtype)
+    first = lambda x: jnp.clip(jnp.floor((x - r + 1.0) / h - 0.5), 0, n - size).astype(jnp.int32)  # noqa: E731
+    i0, j0 = first(c[:, 1]), first(c[:, 0])
+    window = jnp.arange(size)
+    dx = coords[j0[:, None] + window][:, None, :] - c[:, 0, None, None]
+    dz = coords[i0[:, None] + window][:, :, None] - c[:, 1, None, None]
+    return i0, j0, dx, dz
 
 
 def _drops_pullback(n, when, t, center, radius, strength, ct, dtype):
@@ -447,38 +495,21 @@ def _drops_pullback(n, when, t, center, radius, strength, ct, dtype):
     With `P = s·c(u)²` inside the drop (`u = (π d/2r)² < π²/4`, `c(u) = cos √u`) and `A = ct ·
     ∂P/∂u = ct · 2 s c c'`: `d s = Σ ct c²`, `d center = −(π²/2r²) Σ A (x − center)`,
     `d r = −(2/r) Σ A u`: four sums per drop, over the window of the grid around each drop
-    where they all fit (`PULLBACK_WINDOW_FRACTION`; a `lax.cond`), else over the grid. The
+    where they all fit (`DROP_WINDOW_FRACTION`; a `lax.cond`), else over the grid. The
     pullback of `_drops_at`'s scan (JAX's transposes of the recomputed profiles, over the whole
     grid) took 2.5–3× the profiles' forward run; this about 1.3× (3 drops at 128², minima in
-    one process: 0.12 against 0.27 ms, the forward 0.09 ms)."""
-    size = n // PULLBACK_WINDOW_FRACTION
-    if size < 16:
-        return _drops_pullback_in(n, n, when, t, center, radius, strength, ct, dtype)
-    # A window of `size` cells holds a drop spanning 2r/h + 1 cells from any offset.
-    fits = jnp.all(2.0 * radius / grid.spacing(n) + 2.0 <= size)
-    return jax.lax.cond(
-        fits,
-        lambda *a: _drops_pullback_in(n, size, *a, dtype),
-        lambda *a: _drops_pullback_in(n, n, *a, dtype),
-        when, t, center, radius, strength, ct,
-    )
+    one process: 0.12 against 0.27 ms, the forward 0.09 ms; both over the whole grid)."""
+    return _over_windows(n, center, radius, lambda size: _drops_pullback_in(n, size, when, t, center, radius,
+                                                                            strength, ct, dtype))
 
 
 def _drops_pullback_in(n, size: int, when, t, center, radius, strength, ct, dtype):
-    """`_drops_pullback` over each drop's `(size, size)` window of the grid (clamped onto it,
-    starting at the first cell its disk can reach; `size = n`: the whole grid)."""
+    """`_drops_pullback` over each drop's `(size, size)` window (`size = n`: the whole grid)."""
     falls = (when == t).astype(dtype)
-    h = grid.spacing(n)
-    coords = grid.cell_centers(n, dtype)
-    c = center.astype(dtype)
     r = radius.astype(dtype)
     s = strength.astype(dtype) * falls
-    first = lambda x: jnp.clip(jnp.floor((x - r + 1.0) / h - 0.5), 0, n - size).astype(jnp.int32)  # noqa: E731
-    i0, j0 = first(c[:, 1]), first(c[:, 0])
-    window = jnp.arange(size)
+    i0, j0, dx, dz = _windows(n, size, center, radius, dtype)
     g = jax.vmap(lambda i, j: jax.lax.dynamic_slice(ct.astype(dtype), (i, j), (size, size)))(i0, j0)
-    dx = coords[j0[:, None] + window][:, None, :] - c[:, 0, None, None]  # (M, 1, size)
-    dz = coords[i0[:, None] + window][:, :, None] - c[:, 1, None, None]  # (M, size, 1)
     top = 0.25 * jnp.pi**2
     u = top * (dx * dx + dz * dz) / (r * r)[:, None, None]
     cu, slope = _cos_sqrt(jnp.minimum(u, top), slope=True)

@@ -158,6 +158,31 @@ def test_adjoint_memory_does_not_grow_with_steps():
 
 
 @pytest.mark.parametrize("radius", [0.05, 0.18, 0.6])
+def test_drop_fields_over_windows_are_the_whole_grid_profiles(radius):
+    """`water._drops_at` (each falling drop's profile evaluated over its `(N/4)²` window where
+    every drop fits, else over the grid) equals the sum of the whole-grid `drop_profile`s of
+    the drops falling at this step, float64 and float32: drops in the interior, on a sample,
+    across an edge and a corner, one not falling; radii that fit and one that does not."""
+    from jaxcaustics import water
+
+    n, t = 64, 5
+    h = 2.0 / n
+    center = np.asarray([[0.1, -0.2], [-1.0 + 7.5 * h, 0.3], [0.97, 0.0], [-0.99, 0.98], [0.4, 0.4]])
+    when = jnp.asarray([t, t, t, t, t + 1], jnp.int32)
+    r = np.full((5,), radius)
+    r[0] = 0.05
+    s = np.asarray([0.03, -0.02, 0.05, 0.01, 0.04])
+    for dtype, ulp in ((jnp.float64, 1e-16), (jnp.float32, 1e-7)):
+        got = jax.jit(lambda c, r, s: water._drops_at(n, when, t, c, r, s, dtype))(
+            *(jnp.asarray(a, dtype) for a in (center, r, s)))
+        want = sum(water.drop_profile(n, center[m], r[m], s[m], dtype) for m in range(4))
+        assert float(jnp.max(jnp.abs(want))) > 0.009
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=4 * ulp * 0.05)
+        # exactly zero wherever no falling drop's disk reaches
+        np.testing.assert_array_equal(np.asarray(got)[np.asarray(want) == 0], 0.0)
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.18, 0.6])
 def test_drop_profile_pullback_in_closed_form(radius):
     """`water._drops_pullback` (the adjoint's read-out where drops fell) equals JAX's pullback
     of the profiles, float64: drops in the interior, on a sample, across an edge and a corner,
