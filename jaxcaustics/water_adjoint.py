@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax.interpreters import ad
 
-from . import water, water_kernel
+from . import drop_fields, water, water_kernel
 from ._kernels import abstract_eval
 
 
@@ -57,7 +57,7 @@ def _plain(boundary, steps, save_every, h, v, k, lam, drops, start, packed=False
     n, dtype = h.shape[0], h.dtype
 
     def field(t):
-        return water._drops_at(n, when, t, center, radius, strength, dtype)
+        return drop_fields.drops_at(n, when, t, center, radius, strength, dtype)
 
     return water_kernel._evolve(h, v, k, lam, boundary, steps, save_every, start, when, field,
                                 packed)
@@ -127,7 +127,7 @@ def _tangent(boundary, steps, save_every, k, lam, drops, start, th, tv, tdrops):
 
     def field(t):
         def profiles(c, r, s):
-            return water._drops_at(n, when, t, c, r, s, dtype)
+            return drop_fields.drops_at(n, when, t, c, r, s, dtype)
 
         return jax.jvp(profiles, (center, radius, strength), tdrops)[1]
 
@@ -151,7 +151,7 @@ def _adjoint(boundary, steps, save_every, k, lam, drops, start, ct_h, ct_v, ct_f
             qp, q = water_kernel._from_levels(levels)
             dbar = q - lam * qp
 
-            g = water._drops_pullback(n, when, t, center, radius, strength, dbar, dtype)
+            g = drop_fields.drops_pullback(n, when, t, center, radius, strength, dbar, dtype)
             return jax.tree_util.tree_map(jnp.add, acc, g)
 
         return jax.lax.cond(jnp.any(when == t), pull, lambda acc: acc, acc)

@@ -159,11 +159,11 @@ def test_adjoint_memory_does_not_grow_with_steps():
 
 @pytest.mark.parametrize("radius", [0.05, 0.18, 0.6])
 def test_drop_fields_over_windows_are_the_whole_grid_profiles(radius):
-    """`water._drops_at` (each falling drop's profile evaluated over its `(N/4)²` window where
+    """`drop_fields.drops_at` (each falling drop's profile evaluated over its `(N/4)²` window where
     every drop fits, else over the grid) equals the sum of the whole-grid `drop_profile`s of
     the drops falling at this step, float64 and float32: drops in the interior, on a sample,
     across an edge and a corner, one not falling; radii that fit and one that does not."""
-    from jaxcaustics import water
+    from jaxcaustics import drop_fields, water
 
     n, t = 64, 5
     h = 2.0 / n
@@ -173,7 +173,7 @@ def test_drop_fields_over_windows_are_the_whole_grid_profiles(radius):
     r[0] = 0.05
     s = np.asarray([0.03, -0.02, 0.05, 0.01, 0.04])
     for dtype, ulp in ((jnp.float64, 1e-16), (jnp.float32, 1e-7)):
-        got = jax.jit(lambda c, r, s: water._drops_at(n, when, t, c, r, s, dtype))(
+        got = jax.jit(lambda c, r, s: drop_fields.drops_at(n, when, t, c, r, s, dtype))(
             *(jnp.asarray(a, dtype) for a in (center, r, s)))
         want = sum(water.drop_profile(n, center[m], r[m], s[m], dtype) for m in range(4))
         assert float(jnp.max(jnp.abs(want))) > 0.009
@@ -184,11 +184,11 @@ def test_drop_fields_over_windows_are_the_whole_grid_profiles(radius):
 
 @pytest.mark.parametrize("radius", [0.05, 0.18, 0.6])
 def test_drop_profile_pullback_in_closed_form(radius):
-    """`water._drops_pullback` (the adjoint's read-out where drops fell) equals JAX's pullback
+    """`drop_fields.drops_pullback` (the adjoint's read-out where drops fell) equals JAX's pullback
     of the profiles, float64: drops in the interior, on a sample, across an edge and a corner,
     not falling at this step; radii whose drops fit the `(N/4)²` windows (0.05, 0.18 at 64²)
     and one that does not (0.6: the whole-grid branch)."""
-    from jaxcaustics import water
+    from jaxcaustics import drop_fields
 
     n, t = 64, 5
     h = 2.0 / n
@@ -197,8 +197,8 @@ def test_drop_profile_pullback_in_closed_form(radius):
     r = jnp.full((5,), radius).at[0].set(0.05)
     s = jnp.asarray([0.03, -0.02, 0.05, 0.01, 0.04])
     ct = jax.random.normal(jax.random.key(1), (n, n), jnp.float64)
-    want = jax.vjp(lambda c, r, s: water._drops_at(n, when, t, c, r, s, jnp.float64), center, r, s)[1](ct)
-    got = jax.jit(lambda c, r, s, g: water._drops_pullback(n, when, t, c, r, s, g, jnp.float64))(center, r, s, ct)
+    want = jax.vjp(lambda c, r, s: drop_fields.drops_at(n, when, t, c, r, s, jnp.float64), center, r, s)[1](ct)
+    got = jax.jit(lambda c, r, s, g: drop_fields.drops_pullback(n, when, t, c, r, s, g, jnp.float64))(center, r, s, ct)
     for name, a, b in zip(("center", "radius", "strength"), got, want):
         scale = float(jnp.max(jnp.abs(b)))
         assert scale > 0, name
