@@ -183,8 +183,13 @@ UNROLL_TAPS = 6
 
 
 def _axes(px, pz, taps: int, resolution: int):
-    """Per axis (z, then x): window start (int32), rectangle ends, width and the slope of the
-    clipped width in the raw one, each `(M, M)`: all a window pixel's weight derives from.
+    """Per axis (z, then x): window start (int32), rectangle ends, width, the slope of the
+    clipped width in the raw one and the width's reciprocal, each `(M, M)`: all a window
+    pixel's weight derives from. (Reverse mode, `_moments`, multiplies by the reciprocal: with
+    divides there XLA CPU made ten more fusions of the gradient at 512² → 1536², 117 against
+    107, and it ran twice as long, 69–89 against 37–40 ms side by side. The forward run
+    divides: the divides keep the weights out of the window fusion, which would recompute them
+    per window pixel.)
 
     Where the map is at least `taps` wide the window start is clamped into `[0, R − taps]`:
     every window then lies on the map (no padded map to crop), and it still covers every pixel
@@ -203,7 +208,7 @@ def _axes(px, pz, taps: int, resolution: int):
             first = jnp.clip(jnp.clip(first, 0, top).astype(jnp.int32), 0, top)
         else:
             first = first.astype(jnp.int32)
-        out.append((first, lo, hi, width, jnp.where(free, jnp.sign(raw), 0.0)))
+        out.append((first, lo, hi, width, jnp.where(free, jnp.sign(raw), 0.0), 1.0 / width))
     return tuple(out)
 
 
@@ -211,7 +216,7 @@ def _pixel(axis, k: int, resolution: int, slopes: bool = False):
     """Weight of window pixel `k` along one axis (as `_axis`), and with `slopes` its slopes
     in the centre and in the raw width. Exact arithmetic on materialised inputs: every copy
     XLA makes of this computation gives the same bits."""
-    first, lo, hi, width, g = axis
+    first, lo, hi, width, g, _ = axis
     left = first.astype(lo.dtype) + (k - 0.5)
     pix_lo = jnp.maximum(left, -0.5)
     pix_hi = jnp.minimum(left + 1.0, resolution - 0.5)
@@ -321,13 +326,13 @@ def _moments(az, ax, flux, g, r: int, taps: int):
     g = g.ravel()
 
     def ends(axis):  # per window pixel: weight, and whether it holds the rectangle's ends
-        first, lo, hi, width, _ = axis
+        first, lo, hi, _, _, inv = axis
         out = []
         for k in range(taps):
             left = first.astype(lo.dtype) + (k - 0.5)
             pix_lo = jnp.maximum(left, -0.5)
             pix_hi = jnp.minimum(left + 1.0, r - 0.5)
-            w = jnp.maximum(jnp.clip(hi, pix_lo, pix_hi) - jnp.clip(lo, pix_lo, pix_hi), 0.0) / width
+            w = jnp.maximum(jnp.clip(hi, pix_lo, pix_hi) - jnp.clip(lo, pix_lo, pix_hi), 0.0) * inv
             out.append((w, (pix_lo <= lo) & (lo < pix_hi), (pix_lo < hi) & (hi <= pix_hi)))
         return out
 
@@ -350,7 +355,7 @@ def _moments(az, ax, flux, g, r: int, taps: int):
         for (_, at_lo, at_hi), v in zip(table, sums):
             lo = lo + jnp.where(at_lo, v, 0.0)
             hi = hi + jnp.where(at_hi, v, 0.0)
-        f = flux / axis[3]
+        f = flux * axis[5]
         return f * (hi - lo), f * axis[4] * (0.5 * (hi + lo) - dflux)
 
     dcz, drz = slopes(az, gx, rows)
