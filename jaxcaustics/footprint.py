@@ -44,6 +44,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from ._shared_scatter import scatter_add_shared
 from ._kernels import (
     cell_corners,
     cell_corners_transpose,
@@ -296,12 +297,14 @@ def _splat_tangent(statics, residuals, tangents):
         cols.append((w, sc * dcx + sw * drx))
     # The tangent keeps one flat scatter-add per window pixel (a window scatter's transpose, a
     # window gather reduced over the window, measured 2× slower before `_splat_cotangent`).
-    dimage = jnp.zeros((r * r,), flux.dtype)
+    index, values = [], []
     for di, (wz, dwz) in enumerate(rows):
         fz = flux * wz
         dfz = dflux * wz + flux * dwz  # d(flux · az[di])
         for dj, (wx, dwx) in enumerate(cols):
-            dimage = scatter_add(dimage, _index(az, ax, di, dj, r), dfz * wx + fz * dwx)
+            index.append(_index(az, ax, di, dj, r))
+            values.append(dfz * wx + fz * dwx)
+    dimage = scatter_add_shared(jnp.zeros((r * r,), flux.dtype), jnp.stack(index), jnp.stack(values))
     return dimage.reshape(r, r)
 
 
