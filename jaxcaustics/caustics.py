@@ -293,7 +293,9 @@ def _fields_cotangent(statics, residuals, cts, needed):
 
     def rays_ct(slopes, optics, ct):
         if not any(want):  # (the usual case: gradients in the heights alone)
-            return (_rays_cotangent(*slopes, *optics, resolution, fresnel, ct),)
+            # One stacked output: XLA CPU then makes 8 fewer loops over the corners of the
+            # closed form's shared chain than for three separate outputs (99 → 91 fusions).
+            return (jnp.stack(_rays_cotangent(*slopes, *optics, resolution, fresnel, ct)),)
 
         def rays(s, *wanted):
             it = iter(wanted)
@@ -305,6 +307,8 @@ def _fields_cotangent(statics, residuals, cts, needed):
     ct_slopes, *wanted = materialized(
         rays_ct, valid, slopes, (depth, ior, light), (ct_px, ct_pz, ct_trans, ct_landing, ct_ex, ct_ez)
     )
+    if not any(want):
+        ct_slopes = tuple(ct_slopes)
     it = iter(wanted)
     ct_depth, ct_ior, ct_light = (next(it) if w else jnp.zeros_like(o) for w, o in zip(want, (depth, ior, light)))
     ct_height = jax.vjp(corner_slopes, height)[1](ct_slopes)[0]

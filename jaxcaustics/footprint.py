@@ -27,8 +27,8 @@ loop, so no stacked loop residuals. The map itself gets each cell's `taps × tap
 one scatter of whole windows (`_kernels.scatter_add_windows`, 1.3–2× faster than `taps²` flat
 scatter-adds at 512² → 1536², where the map outgrows the cache). Reverse mode does not take
 JAX's transpose of that tangent but its closed form (`_splat_cotangent`, through
-`_kernels.linear_call`, so that forward mode keeps the tangent): the cotangent map gathered once
-per window row, per cell the flux's cotangent and those of the rectangle's centre and width
+`_kernels.linear_call`, so that forward mode keeps the tangent): the cotangent map's windows
+gathered in one gather, per cell the flux's cotangent and those of the rectangle's centre and width
 (which need the gathered sums only at the two pixels holding its ends), materialised, then
 added into the cell's four corners: about half the time of the transpose (with
 `caustics`' staged pullback, `floor_caustics`' gradient is 2.2–2.8× its forward from 128 → 128
@@ -308,15 +308,17 @@ def _splat_tangent(statics, residuals, tangents):
     return dimage.reshape(r, r)
 
 
-_ROW = jax.lax.GatherDimensionNumbers(offset_dims=(2,), collapsed_slice_dims=(), start_index_map=(0,))
-"""Gather `(M, M, taps)` slices of the flat map at `(M, M, 1)` start indices."""
+_WINDOW = jax.lax.GatherDimensionNumbers(offset_dims=(0, 1), collapsed_slice_dims=(), start_index_map=(0, 1))
+"""Gather `(taps, taps, M, M)` windows of the `(R, R)` map at `(M, M, 2)` top-left pixels."""
 
 
 def _moments(az, ax, flux, g, r: int, taps: int):
     """Per cell, the cotangents of the flux and (as the corner weights of `_rect_tangents`'
     transpose) of the rectangle's centre and raw width along each axis, from the cotangent
-    map `g` gathered once per window pixel (one gather per window row: 2× faster than one
-    per pixel at 128², XLA CPU).
+    map `g` gathered once per window pixel: one gather of whole `(taps, taps)` windows, window
+    dimensions first so that each window pixel's `(M, M)` values are contiguous for the sums
+    (XLA CPU, 128² → 128² gradient: 101 → 99 fusions and ~5 % faster than one gather per
+    window row, itself 2× faster than one per pixel).
 
     With `G[i, j]` the window's cotangents, `wz`, `wx` the weights: `d flux = Σ_ij G·wz[i]·wx[j]`.
     A weight's slope in the centre is `±1/width` at the pixels holding the rectangle's ends
@@ -341,11 +343,13 @@ def _moments(az, ax, flux, g, r: int, taps: int):
 
     rows, cols = ends(az), ends(ax)
     gx, gz = [0.0] * taps, [0.0] * taps
+    if taps <= r:  # windows on the map (`_axes`): one gather of whole windows
+        start = jnp.stack([az[0], ax[0]], -1)
+        window = jax.lax.gather(g.reshape(r, r), start, _WINDOW, (taps, taps),
+                                mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
     for di in range(taps):
-        if taps <= r:  # windows on the map (`_axes`): a row's taps are contiguous, one gather
-            start = _index(az, ax, di, 0, r)[..., None]
-            window_row = jax.lax.gather(g, start, _ROW, (taps,), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-            row = [window_row[..., dj] for dj in range(taps)]
+        if taps <= r:
+            row = [window[di, dj] for dj in range(taps)]
         else:
             row = [g.at[_index(az, ax, di, dj, r)].get(mode="promise_in_bounds") for dj in range(taps)]
         for dj, gij in enumerate(row):
