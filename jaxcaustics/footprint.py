@@ -44,15 +44,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._shared_scatter import scatter_add_shared
 from ._kernels import (
     cell_corners,
     cell_corners_transpose,
     linear_call,
     materialized,
-    scatter_add,
     scatter_add_windows,
 )
+from ._shared_scatter import scatter_add_shared
 
 MIN_WIDTH = 1e-4
 """Smallest rectangle side, in pixels (keeps degenerate footprints finite)."""
@@ -295,8 +294,9 @@ def _splat_tangent(statics, residuals, tangents):
         rows.append((w, sc * dcz + sw * drz))
         w, sc, sw = _pixel(ax, k, r, slopes=True)
         cols.append((w, sc * dcx + sw * drx))
-    # The tangent keeps one flat scatter-add per window pixel (a window scatter's transpose, a
-    # window gather reduced over the window, measured 2× slower before `_splat_cotangent`).
+    # One flat scatter-add of every window pixel's values (not a window scatter: its transpose,
+    # a window gather reduced over the window, measured 2× slower before `_splat_cotangent`),
+    # whose `vmap` over tangents scatters contiguous tangent vectors (`_shared_scatter`).
     index, values = [], []
     for di, (wz, dwz) in enumerate(rows):
         fz = flux * wz
@@ -347,12 +347,12 @@ def _moments(az, ax, flux, g, r: int, taps: int):
         start = jnp.stack([az[0], ax[0]], -1)
         window = jax.lax.gather(g.reshape(r, r), start, _WINDOW, (taps, taps),
                                 mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    else:  # tiny maps: per pixel, clipped indices
+        window = [[g.at[_index(az, ax, di, dj, r)].get(mode="promise_in_bounds") for dj in range(taps)]
+                  for di in range(taps)]
     for di in range(taps):
-        if taps <= r:
-            row = [window[di, dj] for dj in range(taps)]
-        else:
-            row = [g.at[_index(az, ax, di, dj, r)].get(mode="promise_in_bounds") for dj in range(taps)]
-        for dj, gij in enumerate(row):
+        for dj in range(taps):
+            gij = window[di][dj]
             gx[di] = gx[di] + gij * cols[dj][0]
             gz[dj] = gz[dj] + rows[di][0] * gij
     dflux = sum(rows[di][0] * gx[di] for di in range(1, taps)) + rows[0][0] * gx[0]
